@@ -1,0 +1,1 @@
+"""The ``cmrl`` command line (installed as ``cmrl_ti.cli``): parse, initialise the runtime, call the library."""

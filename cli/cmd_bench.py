@@ -1,0 +1,98 @@
+"""``cmrl bench ...``: throughput figures printed as JSON (speed targets live here, not in tests)."""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+from .common import build_config, config_options, print_json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="benchmarks (JSON on stdout)")
+    bsub = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    s = bsub.add_parser("sim", parents=[config_options()], help="simulator env-steps/s and render frames/s",
+                        description="Times the full environment step (render + dynamics + collision + reward + "
+                                    "observation, with auto-reset) and the renderer alone, and the same step with "
+                                    "the brute-force torch reference renderer in the same run.")
+    s.add_argument("--envs", type=int, default=512, help="parallel environments (default 512)")
+    s.add_argument("--preset", default="nominal", help="scene preset (default nominal)")
+    s.add_argument("--steps", type=int, default=60, help="timed environment steps (default 60)")
+    s.add_argument("--reference-steps", type=int, default=2, help="timed steps with the reference renderer")
+    s.add_argument("--pool", type=int, default=None, help="scene pool size (default: config scene.pool_size)")
+    s.set_defaults(func=run_sim)
+
+
+def _timed(fn, repeats: int) -> float:
+    """Seconds per call of ``fn`` over ``repeats`` calls (after one warm-up call)."""
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - t0) / repeats
+
+
+def run_sim(args: argparse.Namespace) -> int:
+    import torch
+
+    from cmrl_ti import runtime
+    from cmrl_ti.sim.reference import ReferenceRenderer
+    from cmrl_ti.sim.scene import generate_pool
+    from cmrl_ti.sim.scene_batch import pack_scenes
+
+    cfg = build_config(args, **{"scene.preset": args.preset, "num_envs": args.envs,
+                                "scene.pool_size": args.pool})
+    rt = runtime.init(args.device)
+    from cmrl_ti.task.vec_env import CmrlVecEnv
+
+    t0 = time.perf_counter()
+    scenes = generate_pool(cfg, cfg.scene.pool_size, cfg.seed)
+    pool_s = time.perf_counter() - t0
+    batch = pack_scenes(scenes, rt.torch_device)
+    t0 = time.perf_counter()
+    env = CmrlVecEnv(cfg, batch, device=rt.torch_device)  # compiles kernels on first use
+    setup_s = time.perf_counter() - t0
+    gen = torch.Generator(device=rt.torch_device).manual_seed(0)
+    n = env.num_envs
+
+    def step():
+        actions = torch.rand((n, 4), generator=gen, device=rt.torch_device) * 2.0 - 1.0
+        actions[:, 0] = actions[:, 0].abs()  # mostly forward, so episodes end and auto-reset is exercised
+        env.step(actions)
+
+    with torch.inference_mode():
+        step_s = _timed(step, args.steps)
+        render_s = _timed(env.world.render, args.steps)
+        reset_s = _timed(lambda: env.world.reset(), 5)
+        resets = env.outcome_counts.copy()
+        visible = float(env.world.renderer.vis_count.float().mean())
+        env.world.renderer = ReferenceRenderer(cfg.camera, n, rt.torch_device)
+        ref_step_s = _timed(step, args.reference_steps)
+        ref_render_s = _timed(env.world.render, args.reference_steps)
+    sim_rate = n / step_s
+    ref_rate = n / ref_step_s
+    print_json({
+        "benchmark": "sim",
+        "device": rt.device,
+        "machine": f"{platform.machine()} {rt.cpu_threads} threads",
+        "envs": n,
+        "profile": cfg.camera.profile,
+        "resolution": [cfg.camera.height_px, cfg.camera.width_px],
+        "sampling": cfg.camera.sampling,
+        "preset": cfg.scene.preset,
+        "mean_cylinders_per_scene": float(batch.counts.float().mean()),
+        "mean_visible_cylinders": round(visible, 2),
+        "env_steps_per_s": round(sim_rate, 1),
+        "render_frames_per_s": round(n / render_s, 1),
+        "reset_all_envs_ms": round(reset_s * 1e3, 2),
+        "episodes_ended_during_timing": resets,
+        "reference_env_steps_per_s": round(ref_rate, 1),
+        "reference_render_frames_per_s": round(n / ref_render_s, 1),
+        "speedup_vs_reference": round(sim_rate / ref_rate, 1),
+        "scene_pool": {"scenes": len(scenes), "generate_s": round(pool_s, 3),
+                       "ms_per_scene": round(pool_s / len(scenes) * 1e3, 2)},
+        "setup_s_incl_kernel_compile": round(setup_s, 2),
+    })
+    return 0
+

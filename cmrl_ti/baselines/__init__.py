@@ -1,0 +1,1 @@
+"""Non-learned controllers flown through the same protocol as the learned policies."""

@@ -1,0 +1,533 @@
+"""Typed, frozen configuration: the one source of truth for every number the simulator uses.
+
+Every section is a frozen keyword-only dataclass with a docstring under each field. Configurations are
+plain data: :func:`to_dict` / :func:`from_dict` convert to and from nested dicts (YAML on disk through
+:func:`save_yaml` / :func:`load_yaml`), and :func:`apply_overrides` applies ``section.field=value``
+strings from the command line. Unknown keys and invalid values raise :class:`ConfigError` naming the
+dotted key, so a typo never silently falls back to a default.
+
+Units are in the names (``_m``, ``_s``, ``_mps2``, ``_radps``, ``_deg``); frames follow the world frame
+of the garage: x across the room, y along it (start near y = 0, goal near y = 30), z up.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration key is unknown or its value is invalid; the message names the dotted key."""
+
+
+def _check(ok: bool, key: str, message: str) -> None:
+    if not ok:
+        raise ConfigError(f"{key}: {message}")
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Scenes
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScenePreset:
+    """A family of garages: cylinder diameters drawn uniformly from a range, density set by a Poisson radius."""
+
+    name: str
+    """Preset name as used on the command line (``nominal``, ``ultra-small``, ...)."""
+    diameter_range_m: tuple[float, float]
+    """Cylinder diameters are drawn uniformly from ``[low, high]`` metres."""
+    density_radii_m: tuple[float, ...]
+    """Poisson-disk radii (minimum centre spacing) for evaluation, from dense to sparse."""
+    default_radius_m: float
+    """Radius used when none is given (training uses 3.5 m on ``nominal``)."""
+
+    def __post_init__(self) -> None:
+        low, high = self.diameter_range_m
+        _check(low > 0.0, "diameter_range_m", f"diameters must be positive, got {self.diameter_range_m}")
+        _check(low <= high, "diameter_range_m", f"range is upside down: {self.diameter_range_m}")
+        _check(len(self.density_radii_m) > 0, "density_radii_m", "needs at least one radius")
+        _check(all(r > 0 for r in self.density_radii_m), "density_radii_m", "radii must be positive")
+        _check(list(self.density_radii_m) == sorted(self.density_radii_m), "density_radii_m",
+               "must be listed from dense (small radius) to sparse (large radius)")
+        _check(self.default_radius_m > 0, "default_radius_m", "must be positive")
+
+
+# The paper's seven environments (Section 5.1). Radii scale with the diameter so that traversable gaps remain:
+# the release's comments give 1.8-2.2 m for 1-5 cm, 1.9-2.5 m for 10-30 cm, and the paper's density figure
+# uses 6.0-7.0 m for 400-500 cm; the others are interpolated so that the smallest centre spacing minus the
+# largest diameter stays above one metre (a gap of more than three drone widths).
+SCENE_PRESETS: Mapping[str, ScenePreset] = types.MappingProxyType({
+    p.name: p for p in (
+        ScenePreset(name="nominal", diameter_range_m=(0.10, 0.50), density_radii_m=(3.0, 3.5, 4.0),
+                    default_radius_m=3.5),
+        ScenePreset(name="ultra-small", diameter_range_m=(0.01, 0.05), density_radii_m=(1.8, 2.0, 2.2, 2.4),
+                    default_radius_m=2.0),
+        ScenePreset(name="small", diameter_range_m=(0.10, 0.30), density_radii_m=(1.9, 2.2, 2.5, 2.8),
+                    default_radius_m=2.2),
+        ScenePreset(name="medium", diameter_range_m=(0.40, 0.80), density_radii_m=(2.4, 2.8, 3.2, 3.6),
+                    default_radius_m=2.8),
+        ScenePreset(name="large", diameter_range_m=(1.00, 2.00), density_radii_m=(3.5, 4.0, 4.5, 5.0),
+                    default_radius_m=4.0),
+        ScenePreset(name="extra-large", diameter_range_m=(4.00, 5.00), density_radii_m=(6.0, 6.33, 6.67, 7.0),
+                    default_radius_m=6.5),
+        ScenePreset(name="mixed", diameter_range_m=(0.01, 5.00), density_radii_m=(4.0, 4.5, 5.0, 5.5),
+                    default_radius_m=4.5),
+    )
+})
+TEST_PRESETS: tuple[str, ...] = ("ultra-small", "small", "medium", "large", "extra-large", "mixed")
+"""The six test environments of the paper, in table order."""
+
+
+def scene_preset(name: str) -> ScenePreset:
+    """Return the preset called ``name`` or raise :class:`ConfigError` listing the known ones."""
+    if name not in SCENE_PRESETS:
+        raise ConfigError(f"scene.preset: unknown preset {name!r}; known: {', '.join(SCENE_PRESETS)}")
+    return SCENE_PRESETS[name]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ArenaConfig:
+    """The garage (official release geometry): room box, obstacle field, start and goal areas."""
+
+    room_min_m: tuple[float, float, float] = (-10.0, -2.0, 0.0)
+    """Lower corner of the rendered room (walls, floor) in world metres."""
+    room_max_m: tuple[float, float, float] = (10.0, 38.0, 6.0)
+    """Upper corner of the rendered room (walls, ceiling) in world metres."""
+    obstacle_min_m: tuple[float, float] = (-10.0, 3.0)
+    """Lower (x, y) corner of the area cylinder centres are drawn in."""
+    obstacle_max_m: tuple[float, float] = (10.0, 33.0)
+    """Upper (x, y) corner of the area cylinder centres are drawn in."""
+    start_min_m: tuple[float, float, float] = (-8.0, 0.0, 3.0)
+    """Lower corner of the start area."""
+    start_max_m: tuple[float, float, float] = (8.0, 2.6, 3.0)
+    """Upper corner of the start area."""
+    goal_min_m: tuple[float, float, float] = (-8.0, 27.4, 3.0)
+    """Lower corner of the goal area."""
+    goal_max_m: tuple[float, float, float] = (8.0, 30.0, 4.0)
+    """Upper corner of the goal area."""
+    min_altitude_m: float = 0.4
+    """Flying below this altitude counts as leaving the flight region ("exceed")."""
+    endpoint_clearance_m: float = 1.5
+    """No cylinder surface may come closer than this to the start or the goal."""
+    min_gap_m: float = 1.0
+    """Smallest free gap between two cylinder surfaces (keeps every layout traversable)."""
+    path_grid_m: float = 0.1
+    """Cell size of the occupancy grid used for the shortest-path check."""
+
+    def __post_init__(self) -> None:
+        for name in ("room", "obstacle", "start", "goal"):
+            lo, hi = getattr(self, f"{name}_min_m"), getattr(self, f"{name}_max_m")
+            _check(all(a <= b for a, b in zip(lo, hi)), f"{name}_min_m",
+                   f"lower corner {lo} is not below upper corner {hi}")
+        _check(self.min_altitude_m >= 0, "min_altitude_m", "must be >= 0")
+        _check(self.endpoint_clearance_m >= 0, "endpoint_clearance_m", "must be >= 0")
+        _check(self.min_gap_m > 0, "min_gap_m", "must be positive")
+        _check(self.path_grid_m > 0, "path_grid_m", "must be positive")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SceneConfig:
+    """Which garage family to generate and how."""
+
+    preset: str = "nominal"
+    """Scene preset name (see ``SCENE_PRESETS``)."""
+    radius_m: float | None = None
+    """Poisson-disk radius (minimum centre spacing); ``None`` takes the preset's default."""
+    pool_size: int = 128
+    """Number of pre-generated scenes environments draw from at reset (generation is off the hot path)."""
+    max_attempts: int = 50
+    """Regenerations allowed before giving up on a layout that has no collision-free path."""
+    randomize_endpoints: bool = True
+    """Draw a fresh start and goal (clear of cylinders) at every reset; ``False`` flies each scene's own start
+    and goal, as evaluation does (the path-excess metric needs the stored shortest path)."""
+
+    def __post_init__(self) -> None:
+        _check(self.preset in SCENE_PRESETS, "preset",
+               f"unknown preset {self.preset!r}; known: {', '.join(SCENE_PRESETS)}")
+        _check(self.radius_m is None or self.radius_m > 0, "radius_m", f"must be positive, got {self.radius_m}")
+        _check(self.pool_size >= 1, "pool_size", "must be >= 1")
+        _check(self.max_attempts >= 1, "max_attempts", "must be >= 1")
+
+    @property
+    def resolved_radius_m(self) -> float:
+        """The Poisson radius actually used."""
+        return self.radius_m if self.radius_m is not None else scene_preset(self.preset).default_radius_m
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Camera
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class DepthNoiseConfig:
+    """Optional depth noise for domain randomisation (off by default)."""
+
+    enabled: bool = False
+    """Apply the noise model to rendered depth."""
+    sigma_base_m: float = 0.005
+    """Standard deviation of the Gaussian noise at zero range."""
+    sigma_quadratic_per_m: float = 0.002
+    """Range-dependent part: sigma = base + quadratic * depth^2 (stereo-like error growth)."""
+    dropout_prob: float = 0.01
+    """Probability that a pixel is dropped (set to 0, the invalid value of real depth cameras)."""
+
+    def __post_init__(self) -> None:
+        _check(self.sigma_base_m >= 0, "sigma_base_m", "must be >= 0")
+        _check(self.sigma_quadratic_per_m >= 0, "sigma_quadratic_per_m", "must be >= 0")
+        _check(0.0 <= self.dropout_prob <= 1.0, "dropout_prob", "must be in [0, 1]")
+
+
+SAMPLING_MODES = ("point", "footprint")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CameraConfig:
+    """Pinhole depth camera fixed to the body (x forward, y left, z up), see ``sim/render.py``."""
+
+    profile: str = "cpu"
+    """Name of the profile these values came from (recorded in artifacts)."""
+    width_px: int = 64
+    """Image width in pixels."""
+    height_px: int = 64
+    """Image height in pixels."""
+    hfov_deg: float = 70.0
+    """Horizontal field of view; fx = fy = (W/2) / tan(hfov/2)."""
+    max_range_m: float = 10.0
+    """Depth is clipped to this range; rays that hit nothing read this value."""
+    sampling: str = "footprint"
+    """``point``: one ray through each pixel centre. ``footprint``: conservative, a cylinder that overlaps the
+    pixel's horizontal footprint at all is drawn into it (keeps centimetre poles visible at low resolution)."""
+    noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+    """Depth noise model (off by default)."""
+
+    def __post_init__(self) -> None:
+        _check(self.width_px >= 2 and self.height_px >= 2, "width_px", "image must be at least 2 x 2")
+        _check(0.0 < self.hfov_deg < 179.0, "hfov_deg", f"must be in (0, 179), got {self.hfov_deg}")
+        _check(self.max_range_m > 0, "max_range_m", "must be positive")
+        _check(self.sampling in SAMPLING_MODES, "sampling", f"must be one of {SAMPLING_MODES}, got {self.sampling!r}")
+
+    @property
+    def focal_px(self) -> float:
+        """fx = fy in pixels."""
+        return (self.width_px / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+
+    @property
+    def vfov_deg(self) -> float:
+        """Vertical field of view implied by the square-pixel pinhole model."""
+        return math.degrees(2.0 * math.atan((self.height_px / 2.0) / self.focal_px))
+
+
+CAMERA_PROFILES: Mapping[str, CameraConfig] = types.MappingProxyType({
+    # The paper's camera: 256 x 256, 70 degrees, one ray per pixel centre.
+    "paper": CameraConfig(profile="paper", width_px=256, height_px=256, sampling="point"),
+    # CPU training: 64 x 64 keeps the VAE encoder near 16 k images/s on 2 cores; footprint sampling keeps
+    # 1-2 cm poles visible although a pixel spans 1.9 cm at 1 m.
+    "cpu": CameraConfig(profile="cpu", width_px=64, height_px=64, sampling="footprint"),
+})
+
+
+def camera_profile(name: str) -> CameraConfig:
+    """Return the camera profile called ``name`` or raise :class:`ConfigError`."""
+    if name not in CAMERA_PROFILES:
+        raise ConfigError(f"camera.profile: unknown profile {name!r}; known: {', '.join(CAMERA_PROFILES)}")
+    return CAMERA_PROFILES[name]
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Vehicle
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class AirframeConfig:
+    """The physical vehicle (250 mm class quadrotor of the paper's real-world tests)."""
+
+    body_radius_m: float = 0.15
+    """Radius of the collision sphere around the body centre."""
+    mass_kg: float = 0.72
+    """Mass, used only for thrust setpoints in deployment."""
+    motor_time_constant_s: float = 0.05
+    """Motor time constant of the real vehicle (deployment MPC)."""
+    max_jerk_mps3: float = 20.0
+    """Jerk limit used when shaping commands for the real vehicle."""
+
+    def __post_init__(self) -> None:
+        _check(self.body_radius_m > 0, "body_radius_m", f"must be positive, got {self.body_radius_m}")
+        _check(self.mass_kg > 0, "mass_kg", "must be positive")
+        _check(self.motor_time_constant_s >= 0, "motor_time_constant_s", "must be >= 0")
+        _check(self.max_jerk_mps3 > 0, "max_jerk_mps3", "must be positive")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DynamicsConfig:
+    """Point-mass quadrotor: yaw-frame acceleration commands through a first-order lag."""
+
+    control_hz: float = 10.0
+    """Policy / command rate (paper: 10 Hz)."""
+    substeps: int = 10
+    """Physics substeps per control step (10 at 10 Hz = 100 Hz integration and collision checks)."""
+    accel_limit_mps2: tuple[float, float, float] = (4.0, 4.0, 1.0)
+    """Action 1.0 maps to these accelerations along yaw-frame x (forward), y (left), z (up)."""
+    yaw_rate_limit_radps: float = 0.6
+    """Action 1.0 maps to this yaw rate."""
+    lag_time_constant_range_s: tuple[float, float] = (0.1, 0.1)
+    """First-order lag between commanded and actual acceleration; drawn uniformly per episode from this range
+    (equal ends: no randomisation)."""
+    gravity_mps2: float = 9.81
+    """Gravity, used to tilt the body (and camera) along the thrust direction a + g."""
+    max_speed_mps: float = 50.0
+    """A speed above this is treated as a diverged state and ends the episode."""
+
+    def __post_init__(self) -> None:
+        _check(self.control_hz > 0, "control_hz", "must be positive")
+        _check(self.substeps >= 1, "substeps", "must be >= 1")
+        _check(self.control_hz * self.substeps >= 100.0, "substeps",
+               f"physics must run at >= 100 Hz, got {self.control_hz * self.substeps:g} Hz")
+        _check(all(a > 0 for a in self.accel_limit_mps2), "accel_limit_mps2", "must be positive")
+        _check(self.yaw_rate_limit_radps > 0, "yaw_rate_limit_radps", "must be positive")
+        lo, hi = self.lag_time_constant_range_s
+        _check(0 < lo <= hi, "lag_time_constant_range_s", f"need 0 < low <= high, got {(lo, hi)}")
+        _check(self.gravity_mps2 > 0, "gravity_mps2", "must be positive")
+
+    @property
+    def dt_s(self) -> float:
+        """Control period."""
+        return 1.0 / self.control_hz
+
+    @property
+    def substep_dt_s(self) -> float:
+        """Physics substep."""
+        return 1.0 / (self.control_hz * self.substeps)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Task
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class RewardConfig:
+    """The paper's reward (Section 4.2, Table 1): terminal constants and the dense progress terms."""
+
+    r_arrive: float = 0.0
+    """Reward on goal arrival (no explicit bonus)."""
+    r_collision: float = -10.0
+    """Reward on collision."""
+    r_exceed: float = -10.0
+    """Reward on leaving the flight region."""
+    lambda_d: float = -0.01
+    """Weight of log horizontal distance."""
+    lambda_z: float = -0.002
+    """Weight of the absolute vertical distance."""
+    lambda_v: float = -0.001
+    """Weight of max(0, v_hor - v_max) * v_hor."""
+    lambda_dir: float = -0.003
+    """Weight of the L1 gap between goal direction and velocity direction."""
+    lambda_ang: float = -0.005
+    """Weight of the body angular speed."""
+    lambda_lat: float = -0.0005
+    """Weight of lateral and backward body-frame speed."""
+    v_max_mps: float = 3.0
+    """Horizontal speed limit of the speed term."""
+    min_log_distance_m: float = 0.05
+    """log d_hor is evaluated at max(d_hor, this) so the reward stays finite at the goal."""
+
+    def __post_init__(self) -> None:
+        _check(self.v_max_mps > 0, "v_max_mps", "must be positive")
+        _check(self.min_log_distance_m > 0, "min_log_distance_m", "must be positive")
+
+
+@dataclass(frozen=True, kw_only=True)
+class EpisodeConfig:
+    """Episode limits."""
+
+    arrive_radius_m: float = 0.4
+    """Arrival: 3-D distance to the goal below this (d_min)."""
+    max_episode_s: float = 100.0
+    """Time limit (truncation, not termination); the release caps episodes at 100 s."""
+
+    def __post_init__(self) -> None:
+        _check(self.arrive_radius_m > 0, "arrive_radius_m", "must be positive")
+        _check(self.max_episode_s > 0, "max_episode_s", "must be positive")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Config:
+    """Everything one simulation run needs."""
+
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    """Scene family."""
+    arena: ArenaConfig = field(default_factory=ArenaConfig)
+    """Garage geometry."""
+    camera: CameraConfig = field(default_factory=lambda: CAMERA_PROFILES["cpu"])
+    """Depth camera."""
+    airframe: AirframeConfig = field(default_factory=AirframeConfig)
+    """Vehicle."""
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    """Point-mass dynamics."""
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    """Reward terms."""
+    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+    """Episode limits."""
+    num_envs: int = 512
+    """Parallel environments."""
+    seed: int = 0
+    """Master seed: scene pool, episode randomisation and noise derive from it."""
+
+    def __post_init__(self) -> None:
+        _check(self.num_envs >= 1, "num_envs", f"must be >= 1, got {self.num_envs}")
+        _check(self.seed >= 0, "seed", "must be >= 0")
+
+    @property
+    def max_episode_steps(self) -> int:
+        """Time limit in control steps."""
+        return int(round(self.episode.max_episode_s * self.dynamics.control_hz))
+
+    def with_profile(self, name: str) -> Config:
+        """This configuration with the camera replaced by the named profile."""
+        return dataclasses.replace(self, camera=camera_profile(name))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# dict / YAML conversion
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Nested plain dict of a config dataclass (tuples become lists, ready for YAML/JSON)."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return plain(dataclasses.asdict(cfg))
+
+
+def _convert(tp: Any, value: Any, key: str) -> Any:
+    """Convert a plain value to the annotated type ``tp``, raising ConfigError naming ``key``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        return from_dict(tp, value, prefix=key)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for alt in (a for a in args if a is not type(None)):
+            try:
+                return _convert(alt, value, key)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{key}: invalid value {value!r}")
+    if origin is tuple:
+        _check(isinstance(value, (list, tuple)), key, f"expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{key}[{i}]") for i, v in enumerate(value))
+        _check(len(value) == len(args), key, f"expected {len(args)} values, got {len(value)}")
+        return tuple(_convert(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is bool:
+        _check(isinstance(value, bool), key, f"expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        _check(isinstance(value, int) and not isinstance(value, bool), key, f"expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        _check(isinstance(value, (int, float)) and not isinstance(value, bool), key,
+               f"expected a number, got {value!r}")
+        _check(math.isfinite(value), key, f"must be finite, got {value!r}")
+        return float(value)
+    if tp is str:
+        _check(isinstance(value, str), key, f"expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported field type {tp!r}")
+
+
+def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> Any:
+    """Build the dataclass ``cls`` from a nested dict; missing keys keep their defaults.
+
+    Raises:
+        ConfigError: on unknown keys, wrong types or values rejected by the dataclass' validation, naming
+            the dotted key (for example ``camera.hfov_deg: must be in (0, 179), got 200``).
+    """
+    data = {} if data is None else data
+    dotted = (lambda k: f"{prefix}.{k}" if prefix else k)
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{dotted(unknown[0])}: unknown key; valid keys here: {', '.join(sorted(names))}")
+    kwargs = {}
+    for name, value in data.items():
+        kwargs[name] = _convert(hints[name], value, dotted(name))
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:
+        raise ConfigError(f"{prefix}.{exc}" if prefix else str(exc)) from None
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``a.b.c=value`` strings (value parsed as YAML) to a nested dict, returning a new dict."""
+    import copy
+
+    out = copy.deepcopy(data)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected KEY=VALUE, e.g. camera.width_px=48")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"{key}: {part} is not a section")
+        node[parts[-1]] = yaml.safe_load(raw)
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None,
+                profile: str | None = None) -> Config:
+    """Defaults, then a YAML file, then ``key=value`` overrides; the camera starts from its named profile."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file {path} does not exist")
+        loaded = yaml.safe_load(path.read_text())
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ConfigError(f"config file {path}: top level must be a mapping")
+        data = loaded or {}
+    data = apply_overrides(data, overrides or [])
+    # The camera section starts from its named profile (``--profile`` wins over the file's), then the
+    # section's other keys apply on top, so `camera: {profile: paper, max_range_m: 12}` means what it says.
+    camera = data.get("camera") or {}
+    if not isinstance(camera, dict):
+        raise ConfigError(f"camera: expected a mapping, got {camera!r}")
+    name = profile or camera.get("profile")
+    if name is not None:
+        data["camera"] = {**to_dict(camera_profile(name)), **camera, "profile": name}
+    return from_dict(Config, data)
+
+
+def save_yaml(cfg: Any, path: str | Path) -> None:
+    """Write a config dataclass as YAML."""
+    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+
+
+def load_yaml(cls: type, path: str | Path) -> Any:
+    """Read a config dataclass of type ``cls`` from YAML."""
+    return from_dict(cls, yaml.safe_load(Path(path).read_text()))

@@ -1,0 +1,627 @@
+"""Garage scenes: Poisson-disk cylinder layouts, start and goal, a solvability check, JSON on disk.
+
+A scene is the static part of an episode (paper Section 5.1): vertical floor-to-ceiling cylinders in the
+garage of :class:`~cmrl_ti.config.ArenaConfig`, a start and a goal. Generation is deterministic in
+``(preset, radius_m, seed, arena, body_radius_m)`` and uses only explicit numpy Generators derived from the
+seed, so the same arguments give a bit-identical JSON file on every machine.
+
+Poisson radius: scipy's ``qmc.PoissonDisk`` (>= 1.15, ``rng=`` keyword) samples directly in the box
+``[l_bounds, u_bounds]`` and compares candidate distances with ``radius`` in those same units, so ``radius``
+is the minimum centre spacing in metres (not a unit-cube radius). Its neighbour grid stores samples as
+float32, which can let two centres end up a few micrometres closer than ``radius``; such rare pairs are
+removed afterwards so the spacing holds exactly in float64.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import numbers
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+from scipy.stats import qmc
+
+from cmrl_ti.config import AirframeConfig, ArenaConfig, Config, scene_preset
+
+SCENE_FORMAT = "cmrl-scene/1"
+"""Value of the ``"format"`` key of every scene file."""
+
+_ENDPOINT_TRIES = 100
+"""Start/goal samples tried before offending cylinders are removed instead."""
+_MAX_POISSON_POINTS = 20_000
+"""Refuse radii so small that ``fill_space`` would run for minutes."""
+
+
+def derive_seed(*parts: int | str) -> int:
+    """A deterministic 63-bit seed from integers and strings (per-scene, per-repetition seeds).
+
+    Strings are hashed with SHA-256 (never Python's salted ``hash``); each part is tagged with its type so
+    ``derive_seed(1)`` and ``derive_seed("1")`` differ. The words go through ``numpy.random.SeedSequence``.
+
+    Raises:
+        ValueError: with no parts, an integer outside [0, 2**64) or a part that is neither an int nor a str.
+    """
+    if not parts:
+        raise ValueError("derive_seed needs at least one part")
+    # Fixed-width words (count, then tag, low, high per part): SeedSequence pads short entropy with zeros, so
+    # variable-length encodings would let derive_seed(1) collide with derive_seed(1, 0).
+    words: list[int] = [len(parts)]
+    for part in parts:
+        if isinstance(part, str):
+            tag, value = 1, int.from_bytes(hashlib.sha256(part.encode("utf-8")).digest()[:8], "little")
+        elif isinstance(part, (int, np.integer)) and not isinstance(part, bool):
+            if not 0 <= part < 2**64:
+                raise ValueError(f"derive_seed: integer parts must be in [0, 2**64), got {part}")
+            tag, value = 0, int(part)
+        else:
+            raise ValueError(f"derive_seed: parts must be int or str, got {part!r}")
+        words += [tag, value & 0xFFFFFFFF, value >> 32]
+    state = np.random.SeedSequence(words).generate_state(1, dtype=np.uint64)[0]
+    return int(state >> np.uint64(1))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Scene and its JSON form
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _fail(source: str, key: str, message: str) -> None:
+    raise ValueError(f"{source}: {key}: {message}")
+
+
+def _number(value: Any, source: str, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        _fail(source, key, f"expected a number, got {value!r}")
+    if not math.isfinite(value):
+        _fail(source, key, f"must be finite, got {value!r}")
+    return float(value)
+
+
+def _vec3(value: Any, source: str, key: str) -> tuple[float, float, float]:
+    if not isinstance(value, list) or len(value) != 3:
+        _fail(source, key, f"expected a list of 3 numbers, got {value!r}")
+    return tuple(_number(v, source, f"{key}[{i}]") for i, v in enumerate(value))  # type: ignore[return-value]
+
+
+def _parse_cylinders(value: Any, source: str) -> np.ndarray:
+    if not isinstance(value, list):
+        _fail(source, '"cylinders"', f"expected a list of [x_m, y_m, radius_m] rows, got {value!r}")
+    rows = []
+    for i, row in enumerate(value):
+        key = f'"cylinders"[{i}]'
+        if not isinstance(row, list) or len(row) != 3:
+            _fail(source, key, f"expected a row [x_m, y_m, radius_m] of 3 numbers, got {row!r}")
+        x, y, r = (_number(v, source, key) for v in row)
+        if r <= 0:
+            _fail(source, key, f"radius must be positive, got {r!r}")
+        rows.append((x, y, r))
+    return np.array(rows, dtype=np.float64).reshape(-1, 3)
+
+
+_REQUIRED_KEYS = ("format", "cylinders", "room", "start_m", "goal_m")
+_OPTIONAL_KEYS = ("preset", "seed", "radius_m", "shortest_path_m", "body_radius_m", "min_altitude_m")
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """One garage layout. Cylinders are vertical and span floor to ceiling.
+
+    Equality compares every field (the cylinder array element-wise); scenes are not hashable.
+    """
+
+    cylinders_m: np.ndarray
+    """Shape: (K, 3) float64 rows ``[x_m, y_m, radius_m]``, read-only; K may be 0."""
+    room_min_m: tuple[float, float, float]
+    """Lower corner of the room (walls, floor)."""
+    room_max_m: tuple[float, float, float]
+    """Upper corner of the room (walls, ceiling)."""
+    start_m: tuple[float, float, float]
+    """Start position in world metres."""
+    goal_m: tuple[float, float, float]
+    """Goal position in world metres."""
+    preset: str
+    """Preset the scene was generated from (``custom`` for hand-written files)."""
+    radius_m: float
+    """Poisson-disk radius (minimum centre spacing) used; 0 for hand-written layouts."""
+    seed: int
+    """Seed passed to :func:`generate_scene` (regenerates this scene exactly)."""
+    shortest_path_m: float
+    """Length of the shortest collision-free path start -> goal (see :func:`shortest_path`)."""
+    body_radius_m: float
+    """Obstacle inflation used for the path check."""
+    min_altitude_m: float
+    """Lower bound of the flight region (``ArenaConfig.min_altitude_m``)."""
+
+    def __post_init__(self) -> None:
+        cyl = np.array(self.cylinders_m, dtype=np.float64)
+        if cyl.size == 0:
+            cyl = cyl.reshape(0, 3)
+        if cyl.ndim != 2 or cyl.shape[1] != 3:
+            raise ValueError(f"Scene.cylinders_m: expected shape (K, 3), got {cyl.shape}")
+        cyl.setflags(write=False)
+        object.__setattr__(self, "cylinders_m", cyl)
+        for name in ("room_min_m", "room_max_m", "start_m", "goal_m"):
+            value = tuple(float(v) for v in getattr(self, name))
+            if len(value) != 3:
+                raise ValueError(f"Scene.{name}: expected 3 numbers, got {value}")
+            object.__setattr__(self, name, value)
+        for name in ("radius_m", "shortest_path_m", "body_radius_m", "min_altitude_m"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        object.__setattr__(self, "seed", int(self.seed))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Scene):
+            return NotImplemented
+        return all(
+            np.array_equal(getattr(self, f.name), getattr(other, f.name)) if f.name == "cylinders_m"
+            else getattr(self, f.name) == getattr(other, f.name)
+            for f in dataclasses.fields(self)
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+    @property
+    def num_cylinders(self) -> int:
+        """K, the number of cylinders."""
+        return int(self.cylinders_m.shape[0])
+
+    @property
+    def straight_line_m(self) -> float:
+        """3-D distance from start to goal (a lower bound of ``shortest_path_m``)."""
+        return math.dist(self.start_m, self.goal_m)
+
+    def to_json_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready dict (format ``cmrl-scene/1``)."""
+        return {
+            "format": SCENE_FORMAT,
+            "preset": self.preset,
+            "seed": self.seed,
+            "radius_m": self.radius_m,
+            "body_radius_m": self.body_radius_m,
+            "min_altitude_m": self.min_altitude_m,
+            "shortest_path_m": self.shortest_path_m,
+            "room": {"min_m": list(self.room_min_m), "max_m": list(self.room_max_m)},
+            "start_m": list(self.start_m),
+            "goal_m": list(self.goal_m),
+            "cylinders": self.cylinders_m.tolist(),
+        }
+
+    @classmethod
+    def from_json_dict(cls, d: dict, source: str = "scene") -> Scene:
+        """Validate and build a scene from its JSON dict.
+
+        ``format``, ``cylinders``, ``room``, ``start_m`` and ``goal_m`` are required; the other keys default
+        (``preset`` "custom", ``seed`` 0, ``radius_m`` 0, ``body_radius_m`` the airframe's, ``min_altitude_m``
+        the arena's). A missing or null ``shortest_path_m`` is computed here. Cylinders may overlap.
+
+        Raises:
+            ValueError: naming ``source`` and the offending key, e.g.
+                ``scene.json: "cylinders"[3]: radius must be positive, got -0.1``.
+        """
+        if not isinstance(d, dict):
+            _fail(source, "top level", f"expected a JSON object, got {type(d).__name__}")
+        for key in _REQUIRED_KEYS:
+            if key not in d:
+                _fail(source, f'"{key}"', "missing key" + (f' (expected "{SCENE_FORMAT}")' if key == "format" else ""))
+        unknown = sorted(set(d) - set(_REQUIRED_KEYS) - set(_OPTIONAL_KEYS))
+        if unknown:
+            _fail(source, f'"{unknown[0]}"', f"unknown key; valid keys: {', '.join(_REQUIRED_KEYS + _OPTIONAL_KEYS)}")
+        if d["format"] != SCENE_FORMAT:
+            _fail(source, '"format"', f'expected "{SCENE_FORMAT}", got {d["format"]!r}')
+        cylinders = _parse_cylinders(d["cylinders"], source)
+        room = d["room"]
+        if not isinstance(room, dict) or set(room) != {"min_m", "max_m"}:
+            _fail(source, '"room"', f'expected {{"min_m": [x, y, z], "max_m": [x, y, z]}}, got {room!r}')
+        room_min = _vec3(room["min_m"], source, '"room"["min_m"]')
+        room_max = _vec3(room["max_m"], source, '"room"["max_m"]')
+        if not all(a < b for a, b in zip(room_min, room_max)):
+            _fail(source, '"room"', f"min_m {list(room_min)} must be below max_m {list(room_max)} on every axis")
+        points = {}
+        for key in ("start_m", "goal_m"):
+            p = _vec3(d[key], source, f'"{key}"')
+            if not all(lo <= v <= hi for v, lo, hi in zip(p, room_min, room_max)):
+                _fail(source, f'"{key}"', f"{list(p)} lies outside the room {list(room_min)} .. {list(room_max)}")
+            points[key] = p
+        preset = d.get("preset", "custom")
+        if not isinstance(preset, str):
+            _fail(source, '"preset"', f"expected a string, got {preset!r}")
+        seed = d.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            _fail(source, '"seed"', f"expected an integer >= 0, got {seed!r}")
+        floats = {"radius_m": 0.0, "body_radius_m": AirframeConfig.body_radius_m,
+                  "min_altitude_m": ArenaConfig.min_altitude_m}
+        for key, default in floats.items():
+            value = _number(d.get(key, default), source, f'"{key}"')
+            if value < 0 or (key == "body_radius_m" and value == 0):
+                _fail(source, f'"{key}"', f"must be {'positive' if key == 'body_radius_m' else '>= 0'}, got {value}")
+            floats[key] = value
+        length = d.get("shortest_path_m")
+        if length is None:
+            arena = dataclasses.replace(ArenaConfig(), room_min_m=room_min, room_max_m=room_max)
+            length = shortest_path_length_m(cylinders, points["start_m"], points["goal_m"], arena=arena,
+                                            body_radius_m=floats["body_radius_m"])
+            if length is None:
+                _fail(source, '"cylinders"', "no collision-free path from start_m to goal_m for body radius "
+                      f"{floats['body_radius_m']} m")
+        elif _number(length, source, '"shortest_path_m"') < 0:
+            _fail(source, '"shortest_path_m"', f"must be >= 0, got {length}")
+        return cls(cylinders_m=cylinders, room_min_m=room_min, room_max_m=room_max, start_m=points["start_m"],
+                   goal_m=points["goal_m"], preset=preset, seed=seed, shortest_path_m=length, **floats)
+
+    def to_json_text(self) -> str:
+        """The file text: one key per line, one cylinder per line (bit-identical for equal scenes)."""
+        d = self.to_json_dict()
+        rows = d.pop("cylinders")
+        lines = [f"  {json.dumps(k)}: {json.dumps(v)}," for k, v in d.items()]
+        body = ",\n".join(f"    {json.dumps(r)}" for r in rows)
+        lines.append('  "cylinders": [\n' + body + "\n  ]" if rows else '  "cylinders": []')
+        return "{\n" + "\n".join(lines) + "\n}\n"
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the scene as JSON atomically (temporary file in the same folder, then ``os.replace``)."""
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            tmp.write_text(self.to_json_text())
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Scene:
+        """Read and validate a scene file.
+
+        Raises:
+            FileNotFoundError: if ``path`` does not exist.
+            ValueError: if the file is not JSON or fails validation (the message names the key).
+        """
+        path = Path(path)
+        text = path.read_text()
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not valid JSON: {exc}") from None
+        return cls.from_json_dict(d, source=str(path))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Shortest collision-free path
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=4)
+def _grid_graph(nx: int, ny: int, dx_m: float, dy_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CSR arrays (indices, indptr, weights_m) of the full 8-connected nx x ny grid; node = ix * ny + iy.
+
+    Built once per grid shape; each query only masks edges into blocked cells (weight inf).
+    """
+    ox = np.array([-1, -1, -1, 0, 0, 1, 1, 1])
+    oy = np.array([-1, 0, 1, -1, 1, -1, 0, 1])  # increasing flat offsets: indices come out sorted per row
+    ix, iy = np.divmod(np.arange(nx * ny), ny)
+    jx, jy = ix[:, None] + ox, iy[:, None] + oy
+    valid = (jx >= 0) & (jx < nx) & (jy >= 0) & (jy < ny)
+    indices = (jx * ny + jy)[valid].astype(np.int32)
+    weights = np.broadcast_to(np.hypot(ox * dx_m, oy * dy_m), valid.shape)[valid].astype(np.float64)
+    indptr = np.zeros(nx * ny + 1, dtype=np.int32)
+    np.cumsum(valid.sum(axis=1), out=indptr[1:])
+    for array in (indices, indptr, weights):
+        array.setflags(write=False)                                   # shared by every query via the cache
+    return indices, indptr, weights
+
+
+def _visible(p: np.ndarray, q: np.ndarray, cyl: np.ndarray, inflate_m: float) -> np.ndarray:
+    """Which segments p -> q stay outside every cylinder inflated by ``inflate_m``.
+
+    Shape: p (2,) or (M, 2), q (M, 2) -> (M,) bool.
+    """
+    if cyl.shape[0] == 0:
+        return np.ones(q.shape[0], dtype=bool)
+    p = np.broadcast_to(p, q.shape)
+    seg = q - p                                                       # (M, 2)
+    rel = cyl[None, :, :2] - p[:, None, :]                            # (M, K, 2)
+    len2 = np.maximum(np.einsum("md,md->m", seg, seg), 1e-300)
+    t = np.clip(np.einsum("mkd,md->mk", rel, seg) / len2[:, None], 0.0, 1.0)  # closest-point parameter
+    dist2 = ((t[..., None] * seg[:, None, :] - rel) ** 2).sum(-1)
+    return np.all(dist2 >= (cyl[:, 2] + inflate_m) ** 2, axis=1)
+
+
+def _grid_path(cyl: np.ndarray, xy0: np.ndarray, xy1: np.ndarray, arena: ArenaConfig,
+               body_m: float) -> np.ndarray | None:
+    """Cell-centre polyline from Dijkstra on the 8-connected occupancy grid, or None. Shape: (M, 2)."""
+    lo, hi = np.array(arena.room_min_m[:2]), np.array(arena.room_max_m[:2])
+    n = np.maximum(np.ceil((hi - lo) / arena.path_grid_m - 1e-9).astype(int), 3)
+    d = (hi - lo) / n
+    xs, ys = lo[0] + (np.arange(n[0]) + 0.5) * d[0], lo[1] + (np.arange(n[1]) + 0.5) * d[1]
+    free = np.ones((n[0], n[1]), dtype=bool)
+    free[(xs < lo[0] + body_m) | (xs > hi[0] - body_m), :] = False    # walls inflated by the body radius
+    free[:, (ys < lo[1] + body_m) | (ys > hi[1] - body_m)] = False
+    for cx, cy, r in cyl:
+        reach = r + body_m
+        i0, i1 = np.searchsorted(xs, [cx - reach, cx + reach])
+        j0, j1 = np.searchsorted(ys, [cy - reach, cy + reach])
+        if i0 < i1 and j0 < j1:
+            disk = (xs[i0:i1, None] - cx) ** 2 + (ys[None, j0:j1] - cy) ** 2 <= reach * reach
+            free[i0:i1, j0:j1] &= ~disk
+    s = np.clip(((xy0 - lo) / d).astype(int), 0, n - 1)
+    g = np.clip(((xy1 - lo) / d).astype(int), 0, n - 1)
+    if not (free[s[0], s[1]] and free[g[0], g[1]]):
+        return None
+    indices, indptr, weights = _grid_graph(int(n[0]), int(n[1]), float(d[0]), float(d[1]))
+    data = np.where(free.ravel()[indices], weights, np.inf)
+    graph = csr_matrix((data, indices, indptr), shape=(free.size, free.size), copy=False)
+    source, target = int(s[0] * n[1] + s[1]), int(g[0] * n[1] + g[1])
+    dist, pred = dijkstra(graph, directed=True, indices=source, return_predecessors=True)
+    if not np.isfinite(dist[target]):
+        return None
+    nodes = [target]
+    while nodes[-1] != source:
+        nodes.append(int(pred[nodes[-1]]))
+    ix, iy = np.divmod(np.array(nodes[::-1]), n[1])
+    return np.column_stack([xs[ix], ys[iy]])
+
+
+def _string_pull(poly: np.ndarray, cyl: np.ndarray, inflate_m: float) -> np.ndarray:
+    """Greedy shortcutting: from each anchor jump to the farthest vertex in exact line of sight. Shape: (M, 2)."""
+    keep, a = [0], 0
+    while a < len(poly) - 1:
+        hits = np.flatnonzero(_visible(poly[a], poly[a + 1:], cyl, inflate_m))
+        a = a + 1 + (int(hits[-1]) if hits.size else 0)
+        keep.append(a)
+    return poly[keep]
+
+
+def _relax(poly: np.ndarray, cyl: np.ndarray, inflate_m: float, subdivisions: int = 4, rounds: int = 20) -> np.ndarray:
+    """Pull a collision-free polyline taut: subdivide it, then move vertices toward their neighbours' midpoint.
+
+    Red-black sweeps (odd, then even vertices) keep each vertex's neighbours fixed while it moves, and a move
+    is kept only if both new segments are in exact line of sight, so the result stays collision-free and
+    never gets longer; rejected vertices halve their step. Vertices inside the (convex) room stay inside.
+    Shape: (M, 2) -> (M', 2).
+    """
+    frac = np.arange(1, subdivisions + 1) / subdivisions
+    seg = np.diff(poly, axis=0)
+    pts = np.vstack([poly[:1], (poly[:-1, None, :] + frac[None, :, None] * seg[:, None, :]).reshape(-1, 2)])
+    step = np.ones(len(pts))
+    for _ in range(rounds):
+        moved = 0.0
+        for first in (1, 2):
+            i = np.arange(first, len(pts) - 1, 2)
+            if i.size == 0:
+                continue
+            cand = pts[i] + step[i, None] * (0.5 * (pts[i - 1] + pts[i + 1]) - pts[i])
+            ok = _visible(pts[i - 1], cand, cyl, inflate_m) & _visible(cand, pts[i + 1], cyl, inflate_m)
+            if ok.any():
+                moved = max(moved, float(np.abs(cand[ok] - pts[i[ok]]).max()))
+            pts[i[ok]] = cand[ok]
+            step[i] = np.where(ok, np.minimum(1.0, 1.5 * step[i]), 0.5 * step[i])
+        if moved < 1e-6:
+            break
+    return pts
+
+
+def shortest_path(cylinders_m: np.ndarray, start_m, goal_m, *, arena: ArenaConfig,
+                  body_radius_m: float) -> tuple[float, np.ndarray] | None:
+    """Shortest collision-free path from start to goal around the inflated cylinders, or None.
+
+    Cylinders are inflated by ``body_radius_m`` and the walls moved in by it. If the straight segment is free
+    the answer is exact. Otherwise Dijkstra runs on an 8-connected occupancy grid of the room (cell
+    ``arena.path_grid_m``, a cell blocked when its centre lies within radius + body radius of an axis). An
+    8-connected grid path overestimates the Euclidean length by up to ~8 %, so it is then string-pulled and
+    relaxed (:func:`_relax`) with exact segment-versus-circle line-of-sight checks. The result is the length
+    of a truly collision-free polyline, an upper bound that measured within ~0.1-0.3 % of the analytic
+    tangent-arc length around one cylinder and within ~1 % of a 4x finer, fully relaxed reference (the
+    residual comes from Dijkstra picking a slightly worse route when two differ by less than the grid bias).
+    Solvability itself is decided on the grid, so a gap within about one cell of the body diameter may be
+    misjudged; generated scenes keep ``arena.min_gap_m`` between surfaces, far above that.
+
+    Args:
+        cylinders_m: Shape: (K, 3) rows ``[x_m, y_m, radius_m]``.
+        start_m: Start ``(x, y, z)``.
+        goal_m: Goal ``(x, y, z)``.
+        arena: Room bounds and grid cell size.
+        body_radius_m: Vehicle radius used to inflate obstacles and walls.
+
+    Returns:
+        ``(length_m, polyline)`` with ``length_m = sqrt(L_xy^2 + dz^2)`` and the horizontal polyline of shape
+        (M, 2) from start to goal; None if no path exists or start/goal is inside an inflated obstacle.
+    """
+    cyl = np.asarray(cylinders_m, dtype=np.float64)
+    cyl = cyl.reshape(0, 3) if cyl.size == 0 else cyl
+    if cyl.ndim != 2 or cyl.shape[1] != 3:
+        raise ValueError(f"cylinders_m: expected shape (K, 3), got {cyl.shape}")
+    start, goal = np.asarray(start_m, dtype=np.float64), np.asarray(goal_m, dtype=np.float64)
+    if start.shape != (3,) or goal.shape != (3,):
+        raise ValueError(f"start_m and goal_m must have shape (3,), got {start.shape} and {goal.shape}")
+    if not (body_radius_m >= 0 and math.isfinite(body_radius_m)):
+        raise ValueError(f"body_radius_m must be finite and >= 0, got {body_radius_m}")
+    lo = np.array(arena.room_min_m[:2]) + body_radius_m
+    hi = np.array(arena.room_max_m[:2]) - body_radius_m
+    ends = np.stack([start[:2], goal[:2]])
+    if not (np.all(ends >= lo) and np.all(ends <= hi)):
+        return None
+    if cyl.shape[0] and not np.all(np.hypot(*(ends[:, None] - cyl[None, :, :2]).transpose(2, 0, 1))
+                                   >= cyl[:, 2] + body_radius_m):
+        return None
+    if _visible(ends[0], ends[1:], cyl, body_radius_m)[0]:
+        poly = ends
+    else:
+        grid = _grid_path(cyl, ends[0], ends[1], arena, body_radius_m)
+        if grid is None:
+            return None
+        poly = _string_pull(np.vstack([ends[:1], grid, ends[1:]]), cyl, body_radius_m)
+        poly = _string_pull(_relax(poly, cyl, body_radius_m), cyl, body_radius_m)
+    length_xy = float(np.hypot(*np.diff(poly, axis=0).T).sum())
+    return math.hypot(length_xy, goal[2] - start[2]), poly
+
+
+def shortest_path_length_m(cylinders_m: np.ndarray, start_m, goal_m, *, arena: ArenaConfig,
+                           body_radius_m: float) -> float | None:
+    """Length of :func:`shortest_path` in metres, or None when no collision-free path exists."""
+    result = shortest_path(cylinders_m, start_m, goal_m, arena=arena, body_radius_m=body_radius_m)
+    return None if result is None else result[0]
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Generation
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _enforce_spacing(centres_m: np.ndarray, radius_m: float) -> np.ndarray:
+    """Drop the later point of any pair closer than ``radius_m`` (PoissonDisk's float32 grid). Shape: (K, 2)."""
+    pairs = cKDTree(centres_m).query_pairs(radius_m, output_type="ndarray")
+    if pairs.size == 0:
+        return centres_m
+    pairs = np.sort(pairs, axis=1)
+    pairs = pairs[np.hypot(*(centres_m[pairs[:, 0]] - centres_m[pairs[:, 1]]).T) < radius_m]
+    keep = np.ones(len(centres_m), dtype=bool)
+    for i, j in pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]:
+        if keep[i] and keep[j]:
+            keep[j] = False
+    return centres_m[keep]
+
+
+def _fit_radii(centres_m: np.ndarray, radii_m: np.ndarray, order: np.ndarray, min_gap_m: float,
+               min_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Shrink (or drop) cylinders so every pair keeps ``centre distance >= r_i + r_j + min_gap_m``.
+
+    Cylinders are settled in ``order``; each one shrinks to fit its already settled neighbours and is dropped
+    when that would take it below ``min_radius_m``. Only cylinders in a conflicting pair are visited.
+
+    Args:
+        centres_m: Shape: (K, 2).
+        radii_m: Shape: (K,) drawn radii.
+        order: Shape: (K,) a permutation of ``range(K)``.
+        min_gap_m: Smallest free gap between two surfaces.
+        min_radius_m: Smallest radius kept.
+
+    Returns:
+        ``(radii_m, keep)``, shapes (K,) float64 and (K,) bool.
+    """
+    out, keep = radii_m.astype(np.float64).copy(), radii_m >= min_radius_m
+    if len(out) < 2:
+        return out, keep
+    pairs = cKDTree(centres_m).query_pairs(2.0 * out.max() + min_gap_m, output_type="ndarray")
+    if pairs.size == 0:
+        return out, keep
+    dist = np.hypot(*(centres_m[pairs[:, 0]] - centres_m[pairs[:, 1]]).T)
+    bad = dist < out[pairs[:, 0]] + out[pairs[:, 1]] + min_gap_m
+    pairs, dist = pairs[bad], dist[bad]
+    rank = np.empty(len(out), dtype=np.int64)
+    rank[order] = np.arange(len(out))
+    later_first = rank[pairs[:, 0]] > rank[pairs[:, 1]]
+    later = np.where(later_first, pairs[:, 0], pairs[:, 1])
+    earlier = np.where(later_first, pairs[:, 1], pairs[:, 0])
+    for i in sorted(set(later.tolist()), key=lambda k: rank[k]):
+        sel = (later == i) & keep[earlier]
+        # 1 nm of slack keeps the inequality strict after float rounding.
+        allowed = min(out[i], float(np.min(dist[sel] - out[earlier[sel]] - min_gap_m, initial=np.inf)) - 1e-9)
+        if allowed < min_radius_m:
+            keep[i] = False
+        else:
+            out[i] = allowed
+    return out, keep
+
+
+def _place_endpoints(cyl: np.ndarray, arena: ArenaConfig, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Start and goal with ``endpoint_clearance_m`` to every cylinder surface; returns (start, goal, cylinders).
+
+    Draws ``_ENDPOINT_TRIES`` candidate pairs at once and takes the first clear one; if none is clear, the
+    pair with the fewest offenders is used and the offending cylinders are removed.
+    """
+    starts = rng.uniform(arena.start_min_m, arena.start_max_m, size=(_ENDPOINT_TRIES, 3))
+    goals = rng.uniform(arena.goal_min_m, arena.goal_max_m, size=(_ENDPOINT_TRIES, 3))
+    if cyl.shape[0] == 0:
+        return starts[0], goals[0], cyl
+
+    def offending(points: np.ndarray) -> np.ndarray:                  # (T, K)
+        gap = np.hypot(*(points[:, None, :2] - cyl[None, :, :2]).transpose(2, 0, 1)) - cyl[:, 2]
+        return gap < arena.endpoint_clearance_m
+
+    bad = offending(starts) | offending(goals)
+    k = int(np.argmin(bad.sum(axis=1)))
+    return starts[k], goals[k], cyl[~bad[k]]
+
+
+def _layout(preset: str, radius_m: float, seed: int, arena: ArenaConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One candidate layout: cylinders (K, 3), start (3,), goal (3,)."""
+    spec = scene_preset(preset)
+    poisson_ss, diameter_ss, order_ss, endpoint_ss = np.random.SeedSequence(seed).spawn(4)
+    engine = qmc.PoissonDisk(d=2, radius=radius_m, l_bounds=arena.obstacle_min_m, u_bounds=arena.obstacle_max_m,
+                             rng=np.random.default_rng(poisson_ss))
+    centres = _enforce_spacing(np.asarray(engine.fill_space(), dtype=np.float64).reshape(-1, 2), radius_m)
+    low_m, high_m = spec.diameter_range_m
+    radii = 0.5 * np.random.default_rng(diameter_ss).uniform(low_m, high_m, size=len(centres))
+    order = np.random.default_rng(order_ss).permutation(len(centres))
+    radii, keep = _fit_radii(centres, radii, order, arena.min_gap_m, 0.5 * low_m)
+    cyl = np.column_stack([centres, radii])[keep]
+    start, goal, cyl = _place_endpoints(cyl, arena, np.random.default_rng(endpoint_ss))
+    return cyl, start, goal
+
+
+def generate_scene(preset: str, radius_m: float, seed: int, *, arena: ArenaConfig = ArenaConfig(),
+                   body_radius_m: float = AirframeConfig.body_radius_m, max_attempts: int = 50) -> Scene:
+    """Generate a solvable garage scene, deterministically.
+
+    Centres come from Poisson-disk sampling (minimum spacing ``radius_m``) over the obstacle area, diameters
+    uniformly from the preset's range; cylinders are then shrunk or dropped to keep ``arena.min_gap_m``
+    between surfaces, start and goal are drawn with ``arena.endpoint_clearance_m`` clearance, and the layout
+    must have a collision-free path (:func:`shortest_path`). Attempt ``k > 0`` uses ``derive_seed(seed, k)``.
+
+    Raises:
+        ConfigError: for an unknown preset (a ValueError).
+        ValueError: for a non-positive or too small radius, a negative seed or bad attempt count.
+        RuntimeError: if no solvable layout is found in ``max_attempts`` attempts.
+    """
+    scene_preset(preset)
+    is_number = isinstance(radius_m, numbers.Real) and not isinstance(radius_m, bool)
+    if not (is_number and math.isfinite(radius_m) and radius_m > 0):
+        raise ValueError(f"radius_m must be a positive number, got {radius_m!r}")
+    area_m2 = float(np.prod(np.subtract(arena.obstacle_max_m, arena.obstacle_min_m)))
+    if area_m2 / radius_m**2 > _MAX_POISSON_POINTS:
+        raise ValueError(f"radius_m={radius_m} is too small for the {area_m2:g} m^2 obstacle area")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    if not (math.isfinite(body_radius_m) and body_radius_m > 0):
+        raise ValueError(f"body_radius_m must be positive, got {body_radius_m!r}")
+    if max_attempts < 1:
+        raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
+    for attempt in range(max_attempts):
+        cyl, start, goal = _layout(preset, float(radius_m), int(seed) if attempt == 0 else derive_seed(seed, attempt),
+                                   arena)
+        length = shortest_path_length_m(cyl, start, goal, arena=arena, body_radius_m=body_radius_m)
+        if length is not None:
+            return Scene(cylinders_m=cyl, room_min_m=arena.room_min_m, room_max_m=arena.room_max_m,
+                         start_m=tuple(start), goal_m=tuple(goal), preset=preset, radius_m=radius_m, seed=int(seed),
+                         shortest_path_m=length, body_radius_m=body_radius_m, min_altitude_m=arena.min_altitude_m)
+    raise RuntimeError(f"no solvable {preset} layout (radius {radius_m} m, seed {seed}) in {max_attempts} attempts")
+
+
+def generate_pool(cfg: Config, count: int, seed: int, *, progress: bool = False) -> list[Scene]:
+    """``count`` scenes of ``cfg.scene.preset`` at ``cfg.scene.resolved_radius_m``.
+
+    Scene ``i`` uses seed ``derive_seed(seed, "scene-pool", i)``, so pools are reproducible and a pool's
+    prefix does not depend on ``count``. ``progress`` shows a rich progress bar on stderr.
+    """
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 0:
+        raise ValueError(f"count must be an integer >= 0, got {count!r}")
+    seeds = [derive_seed(seed, "scene-pool", i) for i in range(int(count))]
+    items: Any = seeds
+    if progress:
+        from rich.console import Console
+        from rich.progress import track
+
+        items = track(seeds, description=f"scenes ({cfg.scene.preset})", console=Console(stderr=True))
+    return [generate_scene(cfg.scene.preset, cfg.scene.resolved_radius_m, s, arena=cfg.arena,
+                           body_radius_m=cfg.airframe.body_radius_m, max_attempts=cfg.scene.max_attempts)
+            for s in items]

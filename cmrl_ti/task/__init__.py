@@ -1,0 +1,1 @@
+"""The navigation task: observations, rewards, terminations, and the rsl-rl VecEnv adapter."""

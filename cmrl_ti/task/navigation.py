@@ -1,0 +1,75 @@
+"""The navigation task of the paper (Section 4): observation ``s_t``, reward ``r_t``, terminations.
+
+Observation (14 values, world frame unless noted), eq. (4):
+``s_t = [log d_hor, d_z, d_norm (3), v_w (3), euler (3), omega_b (3)]`` with ``d_hor`` the horizontal distance
+to the goal (floored at ``min_log_distance_m`` inside the log), ``d_z = z_goal - z`` (signed), ``d_norm`` the
+unit vector to the goal, ``v_w`` the velocity, ``euler = [roll, pitch, yaw]`` and ``omega_b`` the body rates.
+
+Reward, eq. (5)-(6) with Table 1: the terminal constant for arrival, collision or leaving the flight region,
+otherwise the dense progress reward
+
+``lambda_d log d_hor + lambda_z |d_z| + lambda_v max(0, v_hor - v_max) v_hor + lambda_dir |d_norm - v_norm|_1
++ lambda_ang |omega_b| + lambda_lat (|v_y^B| + max(0, -v_x^B))``.
+
+The vertical term uses ``|d_z|`` so that, with a negative weight, it penalises distance on either side of the
+goal altitude. ``v_norm`` is zero at rest. A diverged state (non-finite or runaway) terminates with reward 0;
+it is counted, never learned from.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..config import RewardConfig
+from ..sim import dynamics
+from ..sim.world import World
+
+OBS_DIM = 14
+OBS_NAMES = ("log_d_hor", "d_z", "d_norm_x", "d_norm_y", "d_norm_z", "v_x", "v_y", "v_z", "roll", "pitch", "yaw",
+             "omega_x", "omega_y", "omega_z")
+
+
+def _unit(v: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    n = v.norm(dim=-1, keepdim=True)
+    return torch.where(n > eps, v / n.clamp_min(eps), torch.zeros_like(v))
+
+
+def goal_geometry(world: World, reward: RewardConfig) -> dict[str, torch.Tensor]:
+    """Distances and directions to the goal. Each value has shape (N,) or (N, 3)."""
+    d = world.goal_w - world.pos_w
+    d_hor = d[:, :2].norm(dim=-1)
+    return {"d": d, "d_hor": d_hor, "log_d_hor": torch.log(d_hor.clamp_min(reward.min_log_distance_m)),
+            "d_z": d[:, 2], "d_norm": _unit(d)}
+
+
+def observation(world: World, reward: RewardConfig) -> torch.Tensor:
+    """The state part ``s_t`` of the observation. Shape: (N, 14)."""
+    g = goal_geometry(world, reward)
+    return torch.cat([g["log_d_hor"][:, None], g["d_z"][:, None], g["d_norm"], world.vel_w, world.euler_rad,
+                      world.omega_b], dim=-1)
+
+
+def progress_terms(world: World, reward: RewardConfig) -> dict[str, torch.Tensor]:
+    """The six weighted terms of the dense progress reward, each of shape (N,) (already multiplied by lambda)."""
+    g = goal_geometry(world, reward)
+    v = world.vel_w
+    v_hor = v[:, :2].norm(dim=-1)
+    v_b = world.body_velocity()
+    return {
+        "distance": reward.lambda_d * g["log_d_hor"],
+        "vertical": reward.lambda_z * g["d_z"].abs(),
+        "speed": reward.lambda_v * (v_hor - reward.v_max_mps).clamp_min(0.0) * v_hor,
+        "direction": reward.lambda_dir * (g["d_norm"] - _unit(v)).abs().sum(-1),
+        "angular": reward.lambda_ang * world.omega_b.norm(dim=-1),
+        "lateral": reward.lambda_lat * (v_b[:, 1].abs() + (-v_b[:, 0]).clamp_min(0.0)),
+    }
+
+
+def compute_reward(world: World, event: torch.Tensor, reward: RewardConfig) -> torch.Tensor:
+    """Reward of the step that produced ``event`` (state after the step). Shape: (N,)."""
+    r = torch.stack(list(progress_terms(world, reward).values()), 0).sum(0)
+    r = torch.where(event == dynamics.EVENT_ARRIVE, torch.full_like(r, reward.r_arrive), r)
+    r = torch.where(event == dynamics.EVENT_COLLISION, torch.full_like(r, reward.r_collision), r)
+    r = torch.where(event == dynamics.EVENT_EXCEED, torch.full_like(r, reward.r_exceed), r)
+    r = torch.where(event == dynamics.EVENT_DIVERGED, torch.zeros_like(r), r)
+    return torch.nan_to_num(r, nan=0.0, posinf=0.0, neginf=0.0)

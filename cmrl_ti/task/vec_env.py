@@ -1,0 +1,143 @@
+"""rsl-rl 5.x ``VecEnv`` adapter around :class:`~cmrl_ti.sim.world.World` and the navigation task.
+
+Observations are a ``TensorDict`` with groups ``policy`` and ``critic`` (both ``[s_t, features]``); use
+``obs_groups = {"actor": ["policy"], "critic": ["critic"]}`` in the runner configuration. The environment
+resets finished episodes inside :meth:`CmrlVecEnv.step` (rsl-rl never calls reset); ``extras["time_outs"]``
+marks truncations so PPO bootstraps them, and ``extras["log"]`` carries per-finished-episode outcomes that
+rsl-rl averages over an iteration (success, collision, exceed, timeout and divergence rates, mean speed).
+
+Depth features come from a pluggable extractor: ``features(depth_m, reset) -> (N, F)``, called once per step
+with the rendered depth and the mask of environments whose episode just restarted (so recurrent encoders can
+zero their state). :class:`NoFeatures` (state only) and :class:`FlatDepthFeatures` (normalised depth pixels)
+are provided here; the VAE / LSTM encoders plug into the same slot.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import torch
+from rsl_rl.env import VecEnv
+from tensordict import TensorDict
+
+from ..config import Config, to_dict
+from ..sim import dynamics
+from ..sim.scene_batch import SceneBatch
+from ..sim.world import World
+from . import navigation
+
+
+class FeatureExtractor(Protocol):
+    """Depth -> features, with per-environment state reset on episode start."""
+
+    feature_dim: int
+    """F, the number of features per environment."""
+
+    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
+        """Features for ``depth_m`` of shape (N, H, W); ``reset`` (N,) bool. Returns shape (N, F)."""
+        ...
+
+
+class NoFeatures:
+    """No depth features: the observation is the 14-value state alone."""
+
+    feature_dim = 0
+
+    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
+        return depth_m.new_zeros((depth_m.shape[0], 0))
+
+
+class FlatDepthFeatures:
+    """The depth image itself, divided by the max range and flattened: F = H * W."""
+
+    def __init__(self, height_px: int, width_px: int, max_range_m: float) -> None:
+        self.feature_dim = height_px * width_px
+        self.max_range_m = max_range_m
+
+    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
+        return depth_m.reshape(depth_m.shape[0], -1) / self.max_range_m
+
+
+OUTCOMES = ("success", "collision", "exceed", "timeout", "diverged")
+
+
+class CmrlVecEnv(VecEnv):
+    """N navigation environments for rsl-rl.
+
+    Args:
+        cfg: Configuration.
+        scenes: Scene pool.
+        device: Torch device (the runtime's).
+        features: Depth feature extractor (default :class:`NoFeatures`).
+        num_envs: Override of ``cfg.num_envs``.
+    """
+
+    def __init__(self, cfg: Config, scenes: SceneBatch, *, device: torch.device | str = "cpu",
+                 features: FeatureExtractor | None = None, num_envs: int | None = None) -> None:
+        self.world = World(cfg, scenes, num_envs=num_envs, device=device)
+        self.sim_cfg = cfg
+        self.cfg = to_dict(cfg)
+        self.num_envs = self.world.num_envs
+        self.num_actions = 4
+        self.max_episode_length = cfg.max_episode_steps
+        self.device = torch.device(device)
+        self.features: FeatureExtractor = features or NoFeatures()
+        self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
+        self.outcome_counts = {k: 0 for k in OUTCOMES}
+        """Episodes finished since construction, by outcome."""
+        self.world.reset()
+        self._obs = self._observe(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
+
+    # ------------------------------------------------------------------------------------------------------------------
+    def _observe(self, reset: torch.Tensor) -> TensorDict:
+        depth = self.world.render()
+        feats = self.features(depth, reset)
+        state = navigation.observation(self.world, self.sim_cfg.reward)
+        obs = torch.nan_to_num(torch.cat([state, feats], dim=-1), nan=0.0, posinf=0.0, neginf=0.0)
+        return TensorDict({"policy": obs, "critic": obs}, batch_size=[self.num_envs], device=self.device)
+
+    def get_observations(self) -> TensorDict:
+        """Observations of the current state (groups ``policy`` and ``critic``, each (N, 14 + F))."""
+        return self._obs
+
+    @property
+    def depth_m(self) -> torch.Tensor:
+        """The depth rendered for the current observations. Shape: (N, H, W), metres."""
+        return self.world.renderer.depth_m
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        """Apply actions ``(N, 4)`` in [-1, 1], reset finished episodes, and return ``obs, rewards, dones, extras``."""
+        event = self.world.step(actions)
+        self.episode_length_buf += 1
+        rewards = navigation.compute_reward(self.world, event, self.sim_cfg.reward)
+        terminated = event != dynamics.EVENT_NONE
+        truncated = (self.episode_length_buf >= self.max_episode_length) & ~terminated
+        dones = terminated | truncated
+        extras: dict = {"time_outs": truncated.to(torch.float32), "log": {}}
+        done_ids = dones.nonzero(as_tuple=False).squeeze(-1)
+        if done_ids.numel() > 0:
+            extras["log"] = self._episode_log(event[done_ids], truncated[done_ids], done_ids)
+            self.world.reset(done_ids)
+            self.episode_length_buf[done_ids] = 0
+        self._obs = self._observe(dones)
+        return self._obs, rewards, dones.to(torch.long), extras
+
+    def _episode_log(self, event: torch.Tensor, truncated: torch.Tensor, ids: torch.Tensor) -> dict[str, torch.Tensor]:
+        outcome = {
+            "success": event == dynamics.EVENT_ARRIVE,
+            "collision": event == dynamics.EVENT_COLLISION,
+            "exceed": event == dynamics.EVENT_EXCEED,
+            "timeout": truncated,
+            "diverged": event == dynamics.EVENT_DIVERGED,
+        }
+        for k, v in outcome.items():
+            self.outcome_counts[k] += int(v.sum())
+        duration_s = self.episode_length_buf[ids].to(torch.float32) * self.sim_cfg.dynamics.dt_s
+        speed = self.world.path_m[ids] / duration_s.clamp_min(1e-6)
+        log = {f"Episode/{k}_rate": v.to(torch.float32) for k, v in outcome.items()}
+        log["Episode/mean_speed_mps"] = speed
+        return log
+
+    def close(self) -> None:
+        """Nothing to release (kept for API symmetry)."""
+

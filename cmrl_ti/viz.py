@@ -1,0 +1,98 @@
+"""Pictures people would rather look at than read: depth images and top views of scenes and flights.
+
+matplotlib is imported inside the functions with the Agg backend, so importing this module costs nothing and
+works without a display.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def depth_to_rgb(depth_m: np.ndarray, max_range_m: float) -> np.ndarray:
+    """Colour-map a depth image (near = bright). Shape: (H, W) -> (H, W, 3) uint8."""
+    plt = _plt()
+    norm = np.clip(np.asarray(depth_m, np.float32) / max_range_m, 0.0, 1.0)
+    rgb = plt.get_cmap("turbo_r")(norm)[..., :3]
+    rgb[np.asarray(depth_m) <= 0.0] = 0.0  # invalid pixels black
+    return (rgb * 255).astype(np.uint8)
+
+
+def save_depth_png(depth_m: np.ndarray, path: str | Path, max_range_m: float, title: str | None = None) -> None:
+    """Write a depth image with a colour bar in metres."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.2, 3.6), dpi=120)
+    im = ax.imshow(depth_m, cmap="turbo_r", vmin=0.0, vmax=max_range_m, interpolation="nearest")
+    fig.colorbar(im, ax=ax, label="depth [m]")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_top_view(scene, path: str | Path, *, trajectories: Sequence[np.ndarray] = (),
+                  speeds: Sequence[np.ndarray] = (), failures: Sequence[bool] = (),
+                  polyline: np.ndarray | None = None, title: str | None = None) -> None:
+    """Top view of a scene: room, cylinders to scale, start, goal, optional flights coloured by speed.
+
+    Args:
+        scene: A :class:`cmrl_ti.sim.scene.Scene`.
+        path: PNG to write.
+        trajectories: Flown positions, each of shape (T, 2 or 3), metres.
+        speeds: Speed along each trajectory, shape (T,), m/s (colours the line).
+        failures: Per trajectory, True marks its end with a red circle.
+        polyline: Shortest path, shape (M, 2).
+    """
+    plt = _plt()
+    from matplotlib.collections import LineCollection, PatchCollection
+    from matplotlib.patches import Circle, Rectangle
+
+    lo, hi = scene.room_min_m, scene.room_max_m
+    fig, ax = plt.subplots(figsize=(4.5, 8.0), dpi=110)
+    ax.add_patch(Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False, lw=1.5, color="k"))
+    cyl = np.asarray(scene.cylinders_m).reshape(-1, 3)
+    ax.add_collection(PatchCollection([Circle((x, y), r) for x, y, r in cyl], facecolor="0.35", edgecolor="0.1",
+                                      lw=0.3))
+    if polyline is not None and len(polyline) > 1:
+        ax.plot(polyline[:, 0], polyline[:, 1], "--", color="tab:green", lw=1.0, label="shortest path")
+    line = None
+    for k, traj in enumerate(trajectories):
+        traj = np.asarray(traj)
+        if len(traj) < 2:
+            continue
+        segs = np.stack([traj[:-1, :2], traj[1:, :2]], 1)
+        sp = np.asarray(speeds[k])[:-1] if k < len(speeds) else np.zeros(len(segs))
+        line = LineCollection(segs, cmap="viridis", norm=plt.Normalize(0.0, 4.0), lw=1.4)
+        line.set_array(sp)
+        ax.add_collection(line)
+        if k < len(failures) and failures[k]:
+            ax.plot(traj[-1, 0], traj[-1, 1], "o", mfc="none", mec="red", ms=9, mew=1.5)
+    if line is not None:
+        fig.colorbar(line, ax=ax, label="speed [m/s]", shrink=0.6)
+    ax.plot(*scene.start_m[:2], "^", color="tab:blue", ms=8, label="start")
+    ax.plot(*scene.goal_m[:2], "*", color="tab:orange", ms=12, label="goal")
+    ax.set_xlim(lo[0] - 0.5, hi[0] + 0.5)
+    ax.set_ylim(lo[1] - 0.5, hi[1] + 0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(loc="lower right", fontsize=7)
+    ax.set_title(title or f"{scene.preset}, radius {scene.radius_m:g} m, seed {scene.seed}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
