@@ -65,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
         record = fly(world, controller, scene_ids=torch.zeros(world.num_envs, dtype=torch.long))
     speeds = [np.linalg.norm(record.velocities_mps[: record.steps[e] + 1, e], axis=-1) for e in range(world.num_envs)]
     plot_top_view(scene, out / "flights.png", trajectories=[record.trajectory(e) for e in range(world.num_envs)],
-                  speeds=speeds, failures=[not s for s in record.success],
+                  speeds=speeds, failures=[not s for s in record.success], starts=record.start_m,
+                  goals=record.goal_m,
                   title=f"{controller.name} in {args.preset} (seed {args.seed})")
 
     table = Table(title=f"{controller.name}: {world.num_envs} flights in one {args.preset} garage")

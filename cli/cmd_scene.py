@@ -9,7 +9,6 @@ Heavy imports (numpy, scipy, matplotlib) happen inside the handlers so ``cmrl --
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
 from .common import CommandError, build_config, config_options
@@ -79,51 +78,14 @@ def _report(scene: Any, json_path: str, png: str | None, arena: Any) -> None:
           f"{scene.num_cylinders} cylinders, shortest path {scene.shortest_path_m:.2f} m "
           f"(straight line {scene.straight_line_m:.2f} m)" + (f", top view {png}" if png else ""))
     if png:
-        plot_top_view(scene, png, arena=arena)
+        import dataclasses
 
+        from cmrl_ti.config import ArenaConfig
+        from cmrl_ti.sim.paths import shortest_path
+        from cmrl_ti.viz import plot_top_view
 
-def plot_top_view(scene: Any, png: str | Path, *, arena: Any = None) -> None:
-    """Write a top view: room outline, cylinders to scale (poles under 5 cm get a dot), start, goal, shortest path.
-
-    Args:
-        scene: A :class:`cmrl_ti.sim.scene.Scene`.
-        png: Output image path.
-        arena: Grid settings for the path; None uses the default arena with the scene's room.
-    """
-    import dataclasses
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle, Rectangle
-
-    from cmrl_ti.config import ArenaConfig
-    from cmrl_ti.sim.scene import shortest_path
-
-    arena = arena or dataclasses.replace(ArenaConfig(), room_min_m=scene.room_min_m, room_max_m=scene.room_max_m)
-    (x0, y0, _), (x1, y1, _) = scene.room_min_m, scene.room_max_m
-    fig, ax = plt.subplots(figsize=(4.0, 4.0 * (y1 - y0) / (x1 - x0) * 0.9 + 0.6), dpi=120)
-    try:
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.5, color="black"))
-        for x, y, r in scene.cylinders_m:
-            ax.add_patch(Circle((x, y), r, color="tab:gray", lw=0))
-        thin = scene.cylinders_m[scene.cylinders_m[:, 2] < 0.05]      # centimetre poles: add a visible dot
-        ax.plot(thin[:, 0], thin[:, 1], ".", color="tab:gray", ms=2)
+        arena = arena or dataclasses.replace(ArenaConfig(), room_min_m=scene.room_min_m, room_max_m=scene.room_max_m)
         result = shortest_path(scene.cylinders_m, scene.start_m, scene.goal_m, arena=arena,
                                body_radius_m=scene.body_radius_m)
-        if result is not None:
-            ax.plot(result[1][:, 0], result[1][:, 1], color="tab:blue", lw=1.2, label=f"path {result[0]:.1f} m")
-        ax.plot(*scene.start_m[:2], marker="o", color="tab:green", ms=7, ls="none", label="start")
-        ax.plot(*scene.goal_m[:2], marker="*", color="tab:red", ms=11, ls="none", label="goal")
-        ax.set_xlim(x0 - 0.5, x1 + 0.5)
-        ax.set_ylim(y0 - 0.5, y1 + 0.5)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.set_title(f"{scene.preset}, radius {scene.radius_m:g} m, seed {scene.seed}", fontsize=8)
-        ax.legend(loc="upper right", fontsize=6)
-        fig.tight_layout()
-        fig.savefig(png)
-    finally:
-        plt.close(fig)
+        plot_top_view(scene, png, polyline=None if result is None else result[1],
+                      path_label=None if result is None else f"shortest path {result[0]:.1f} m")

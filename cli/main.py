@@ -7,6 +7,7 @@ Each subcommand lives in its own module with ``register(subparsers)`` that adds 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from cmrl_ti.config import ConfigError
@@ -27,12 +28,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run ``cmrl``; returns the process exit status."""
+    """Run ``cmrl``; returns the process exit status. User errors print one line (``CMRL_DEBUG=1``: traceback)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         result = args.func(args)
-    except (CommandError, ConfigError, FileNotFoundError) as exc:
+    except (CommandError, ConfigError, FileNotFoundError, ValueError) as exc:
+        if os.environ.get("CMRL_DEBUG"):
+            raise
         print(f"cmrl: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -47,7 +47,9 @@ def save_depth_png(depth_m: np.ndarray, path: str | Path, max_range_m: float, ti
 
 def plot_top_view(scene, path: str | Path, *, trajectories: Sequence[np.ndarray] = (),
                   speeds: Sequence[np.ndarray] = (), failures: Sequence[bool] = (),
-                  polyline: np.ndarray | None = None, title: str | None = None) -> None:
+                  starts: np.ndarray | None = None, goals: np.ndarray | None = None,
+                  polyline: np.ndarray | None = None, path_label: str | None = None,
+                  title: str | None = None) -> None:
     """Top view of a scene: room, cylinders to scale, start, goal, optional flights coloured by speed.
 
     Args:
@@ -56,7 +58,9 @@ def plot_top_view(scene, path: str | Path, *, trajectories: Sequence[np.ndarray]
         trajectories: Flown positions, each of shape (T, 2 or 3), metres.
         speeds: Speed along each trajectory, shape (T,), m/s (colours the line).
         failures: Per trajectory, True marks its end with a red circle.
+        starts, goals: Per-flight endpoints when they differ from the scene's, shape (F, 3).
         polyline: Shortest path, shape (M, 2).
+        path_label: Legend entry of the polyline.
     """
     plt = _plt()
     from matplotlib.collections import LineCollection, PatchCollection
@@ -68,8 +72,10 @@ def plot_top_view(scene, path: str | Path, *, trajectories: Sequence[np.ndarray]
     cyl = np.asarray(scene.cylinders_m).reshape(-1, 3)
     ax.add_collection(PatchCollection([Circle((x, y), r) for x, y, r in cyl], facecolor="0.35", edgecolor="0.1",
                                       lw=0.3))
+    thin = cyl[cyl[:, 2] < 0.05]  # centimetre poles would vanish at this scale: mark them with a dot
+    ax.plot(thin[:, 0], thin[:, 1], ".", color="0.35", ms=2.5)
     if polyline is not None and len(polyline) > 1:
-        ax.plot(polyline[:, 0], polyline[:, 1], "--", color="tab:green", lw=1.0, label="shortest path")
+        ax.plot(polyline[:, 0], polyline[:, 1], "--", color="tab:green", lw=1.0, label=path_label or "shortest path")
     line = None
     for k, traj in enumerate(trajectories):
         traj = np.asarray(traj)
@@ -84,8 +90,10 @@ def plot_top_view(scene, path: str | Path, *, trajectories: Sequence[np.ndarray]
             ax.plot(traj[-1, 0], traj[-1, 1], "o", mfc="none", mec="red", ms=9, mew=1.5)
     if line is not None:
         fig.colorbar(line, ax=ax, label="speed [m/s]", shrink=0.6)
-    ax.plot(*scene.start_m[:2], "^", color="tab:blue", ms=8, label="start")
-    ax.plot(*scene.goal_m[:2], "*", color="tab:orange", ms=12, label="goal")
+    starts = np.asarray([scene.start_m] if starts is None else starts).reshape(-1, 3)
+    goals = np.asarray([scene.goal_m] if goals is None else goals).reshape(-1, 3)
+    ax.plot(starts[:, 0], starts[:, 1], "^", color="tab:blue", ms=7, ls="none", label="start")
+    ax.plot(goals[:, 0], goals[:, 1], "*", color="tab:orange", ms=11, ls="none", label="goal")
     ax.set_xlim(lo[0] - 0.5, hi[0] + 0.5)
     ax.set_ylim(lo[1] - 0.5, hi[1] + 0.5)
     ax.set_aspect("equal")

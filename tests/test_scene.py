@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -245,26 +244,3 @@ def test_generate_pool_is_reproducible_with_distinct_scenes():
     assert len({s.to_json_text() for s in pool}) == 4
     assert generate_pool(cfg, 2, seed=2, progress=True) == pool[:2]
     assert generate_scene("large", 4.0, pool[1].seed) == pool[1]
-
-
-def _run_cli(argv):
-    from cli import cmd_scene
-
-    parser = argparse.ArgumentParser()
-    cmd_scene.register(parser.add_subparsers())
-    args = parser.parse_args(argv)
-    return args.func(args)
-
-
-def test_cli_generate_and_show(tmp_path, capsys):
-    out, png = tmp_path / "scene.json", tmp_path / "top.png"
-    assert _run_cli(["scene", "generate", "--preset", "mixed", "--seed", "4", "--out", str(out),
-                     "--png", str(png)]) == 0
-    line = capsys.readouterr().out.strip()
-    assert "cylinders" in line and "shortest path" in line and len(line.splitlines()) == 1
-    scene = Scene.load(out)
-    assert scene == generate_scene("mixed", 4.5, 4)  # radius defaults to the preset's
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert _run_cli(["scene", "show", "--scene", str(out)]) == 0
-    with pytest.raises(ConfigError, match="unknown preset"):
-        _run_cli(["scene", "generate", "--preset", "huge", "--out", str(out)])

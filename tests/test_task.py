@@ -1,0 +1,174 @@
+"""Observation layout, reward terms against hand-computed values, and the rsl-rl VecEnv contract."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from cmrl_ti.config import Config, EpisodeConfig, RewardConfig, SceneConfig
+from cmrl_ti.sim import dynamics
+from conftest import make_scene
+
+
+def make_world(n=1, cylinders=(), **cfg_kw):
+    from cmrl_ti.sim.scene_batch import pack_scenes
+    from cmrl_ti.sim.world import World
+
+    cfg = Config(scene=SceneConfig(randomize_endpoints=False), **cfg_kw)
+    w = World(cfg, pack_scenes([make_scene(list(cylinders))]), num_envs=n)
+    w.reset()
+    return w
+
+
+def test_observation_layout(rt):
+    from cmrl_ti.task import navigation
+
+    w = make_world()
+    # Goal (0, 29, 3). Put the drone at (3, 25, 2) with velocity (1, 2, 0.5).
+    w.pos_w[0] = torch.tensor([3.0, 25.0, 2.0])
+    w.vel_w[0] = torch.tensor([1.0, 2.0, 0.5])
+    obs = navigation.observation(w, RewardConfig())[0]
+    assert obs.shape == (navigation.OBS_DIM,)
+    assert obs[0].item() == pytest.approx(math.log(5.0))          # d_hor = |(-3, 4)| = 5
+    assert obs[1].item() == pytest.approx(1.0)                    # d_z = 3 - 2
+    assert obs[2:5].tolist() == pytest.approx([-3 / math.sqrt(26), 4 / math.sqrt(26), 1 / math.sqrt(26)])
+    assert obs[5:8].tolist() == pytest.approx([1.0, 2.0, 0.5])
+    assert obs[10].item() == pytest.approx(math.atan2(28.0, 0.0))  # reset faces the goal: yaw = 90 deg
+
+
+def test_progress_reward_terms_equal_hand_computed_values(rt):
+    from cmrl_ti.task import navigation
+
+    rc = RewardConfig()
+    w = make_world()
+    # Drone at (3, 25, 2), goal (0, 29, 3); yaw 0 (facing +x), level; velocity (-1, 4, 0): v_hor = sqrt(17).
+    w.pos_w[0] = torch.tensor([3.0, 25.0, 2.0])
+    w.vel_w[0] = torch.tensor([-1.0, 4.0, 0.0])
+    w.euler_rad[0] = torch.tensor([0.0, 0.0, 0.0])
+    w.omega_b[0] = torch.tensor([0.3, 0.0, 0.4])                  # |omega| = 0.5
+    terms = {k: v.item() for k, v in navigation.progress_terms(w, rc).items()}
+    v_hor = math.sqrt(17.0)
+    d_norm = [-3 / math.sqrt(26), 4 / math.sqrt(26), 1 / math.sqrt(26)]
+    v_norm = [-1 / v_hor, 4 / v_hor, 0.0]
+    expected = {
+        "distance": -0.01 * math.log(5.0),
+        "vertical": -0.002 * 1.0,
+        "speed": -0.001 * (v_hor - 3.0) * v_hor,
+        "direction": -0.003 * sum(abs(a - b) for a, b in zip(d_norm, v_norm)),
+        "angular": -0.005 * 0.5,
+        # body frame at yaw 0 = world: v_x^B = -1 (backward), v_y^B = 4 (lateral): |4| + max(0, 1) = 5
+        "lateral": -0.0005 * 5.0,
+    }
+    assert terms == pytest.approx(expected, rel=1e-5)
+    total = navigation.compute_reward(w, torch.tensor([dynamics.EVENT_NONE], dtype=torch.int32), rc).item()
+    assert total == pytest.approx(sum(expected.values()), rel=1e-5)
+
+
+def test_speed_term_is_zero_below_the_limit_and_log_distance_is_floored(rt):
+    from cmrl_ti.task import navigation
+
+    rc = RewardConfig()
+    w = make_world()
+    w.pos_w[0] = torch.tensor([0.0, 29.0, 3.0])  # exactly at the goal: log is evaluated at the floor
+    w.vel_w[0] = torch.tensor([0.0, 2.9, 0.0])
+    terms = navigation.progress_terms(w, rc)
+    assert terms["speed"].item() == 0.0
+    assert terms["distance"].item() == pytest.approx(-0.01 * math.log(rc.min_log_distance_m))
+
+
+@pytest.mark.parametrize("event,value", [(dynamics.EVENT_ARRIVE, 0.0), (dynamics.EVENT_COLLISION, -10.0),
+                                         (dynamics.EVENT_EXCEED, -10.0), (dynamics.EVENT_DIVERGED, 0.0)])
+def test_terminal_rewards_follow_the_paper_table(rt, event, value):
+    from cmrl_ti.task import navigation
+
+    w = make_world()
+    r = navigation.compute_reward(w, torch.tensor([event], dtype=torch.int32), RewardConfig())
+    assert r.item() == value
+
+
+def make_env(n=4, max_episode_s=100.0, cylinders=(), **kw):
+    from cmrl_ti.sim.scene_batch import pack_scenes
+    from cmrl_ti.task.vec_env import CmrlVecEnv
+
+    cfg = Config(scene=SceneConfig(randomize_endpoints=False), episode=EpisodeConfig(max_episode_s=max_episode_s),
+                 num_envs=n)
+    return CmrlVecEnv(cfg, pack_scenes([make_scene(list(cylinders))]), **kw)
+
+
+def test_vec_env_resets_inside_step_and_reports_outcomes(rt):
+    env = make_env(n=3, cylinders=[[0.0, 4.0, 0.3]])
+    obs = env.get_observations()
+    assert set(obs.keys()) == {"policy", "critic"}
+    assert obs["policy"].shape == (3, 14)
+    # Env 0 flies straight into the pole at (0, 4), env 1 and 2 hover.
+    actions = torch.zeros(3, 4)
+    actions[0, 0] = 1.0
+    for _ in range(30):
+        obs, rew, dones, extras = env.step(actions)
+        if dones[0]:
+            break
+    assert dones.tolist() == [1, 0, 0]
+    assert rew[0].item() == -10.0
+    assert extras["time_outs"].tolist() == [0.0, 0.0, 0.0]
+    assert extras["log"]["Episode/collision_rate"].tolist() == [1.0]
+    assert extras["log"]["Episode/success_rate"].tolist() == [0.0]
+    # Auto-reset: env 0 is back at the start with zero velocity and a fresh episode counter.
+    assert env.world.pos_w[0].tolist() == pytest.approx([0.0, 1.0, 3.0])
+    assert env.episode_length_buf[0].item() == 0
+    assert env.outcome_counts["collision"] == 1
+
+
+def test_vec_env_truncates_on_time_limit(rt):
+    env = make_env(n=2, max_episode_s=0.5)
+    for k in range(5):
+        obs, rew, dones, extras = env.step(torch.zeros(2, 4))
+    assert dones.tolist() == [1, 1]
+    assert extras["time_outs"].tolist() == [1.0, 1.0]
+    assert extras["log"]["Episode/timeout_rate"].tolist() == [1.0, 1.0]
+
+
+def test_nan_state_ends_the_episode_and_never_reaches_the_learner(rt):
+    env = make_env(n=2)
+    env.world.vel_w[1] = float("nan")
+    obs, rew, dones, extras = env.step(torch.zeros(2, 4))
+    assert dones.tolist() == [0, 1]
+    assert torch.isfinite(obs["policy"]).all() and torch.isfinite(rew).all()
+    assert extras["log"]["Episode/diverged_rate"].tolist() == [1.0]
+    assert torch.isfinite(env.world.vel_w).all()
+
+
+def test_flat_depth_feature_slot(rt):
+    from cmrl_ti.task.vec_env import FlatDepthFeatures
+
+    env = make_env(n=2, features=FlatDepthFeatures(64, 64, 10.0))
+    obs = env.get_observations()["policy"]
+    assert obs.shape == (2, 14 + 64 * 64)
+    assert obs[:, 14:].max().item() <= 1.0 and obs[:, 14:].min().item() > 0.0
+    assert torch.equal(obs[:, 14:], env.depth_m.reshape(2, -1) / 10.0)
+
+
+def runner_cfg():
+    return {
+        "num_steps_per_env": 8,
+        "save_interval": 50,
+        "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
+        "actor": {"class_name": "MLPModel", "hidden_dims": [32, 32], "activation": "elu", "obs_normalization": True,
+                  "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": 0.5}},
+        "critic": {"class_name": "MLPModel", "hidden_dims": [32, 32], "activation": "elu", "obs_normalization": True},
+        "algorithm": {"class_name": "PPO", "num_learning_epochs": 2, "num_mini_batches": 2, "learning_rate": 1e-3},
+    }
+
+
+def test_vec_env_drives_rsl_rl_on_policy_runner(rt, tmp_path):
+    from rsl_rl.runners import OnPolicyRunner
+
+    env = make_env(n=8, max_episode_s=1.0, cylinders=[[0.0, 6.0, 0.2]])
+    runner = OnPolicyRunner(env, runner_cfg(), log_dir=str(tmp_path), device="cpu")
+    before = [p.detach().clone() for p in runner.alg.actor.parameters()]
+    runner.learn(num_learning_iterations=2)
+    after = list(runner.alg.actor.parameters())
+    assert runner.current_learning_iteration == 1
+    assert any(not torch.equal(a, b) for a, b in zip(before, after))
+    assert any(p.name.startswith("model_") for p in tmp_path.iterdir())
