@@ -62,10 +62,11 @@ def run(args: argparse.Namespace) -> int:
 
     controller = ReactiveController(cfg)
     with console.status(f"flying {world.num_envs} flights with {controller.name}"):
-        record = fly(world, controller, scene_ids=torch.zeros(world.num_envs, dtype=torch.long))
-    speeds = [np.linalg.norm(record.velocities_mps[: record.steps[e] + 1, e], axis=-1) for e in range(world.num_envs)]
-    plot_top_view(scene, out / "flights.png", trajectories=[record.trajectory(e) for e in range(world.num_envs)],
-                  speeds=speeds, failures=[not s for s in record.success], starts=record.start_m,
+        record = fly(world, controller, scene_ids=torch.zeros(world.num_envs, dtype=torch.long),
+                     record=range(world.num_envs))
+    flights = [record.trajectories[e] for e in range(world.num_envs)]
+    plot_top_view(scene, out / "flights.png", trajectories=[p for p, _ in flights], speeds=[s for _, s in flights],
+                  failures=[not s for s in record.success], starts=record.start_m,
                   goals=record.goal_m,
                   title=f"{controller.name} in {args.preset} (seed {args.seed})")
 

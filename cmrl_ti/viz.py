@@ -45,29 +45,34 @@ def save_depth_png(depth_m: np.ndarray, path: str | Path, max_range_m: float, ti
     plt.close(fig)
 
 
-def plot_top_view(scene, path: str | Path, *, trajectories: Sequence[np.ndarray] = (),
-                  speeds: Sequence[np.ndarray] = (), failures: Sequence[bool] = (),
-                  starts: np.ndarray | None = None, goals: np.ndarray | None = None,
-                  polyline: np.ndarray | None = None, path_label: str | None = None,
-                  title: str | None = None) -> None:
-    """Top view of a scene: room, cylinders to scale, start, goal, optional flights coloured by speed.
+def draw_top_view(ax, scene, *, trajectories: Sequence[np.ndarray] = (), speeds: Sequence[np.ndarray] = (),
+                  failures: Sequence[bool] = (), starts: np.ndarray | None = None, goals: np.ndarray | None = None,
+                  polyline: np.ndarray | None = None, path_label: str | None = None, title: str | None = None,
+                  speed_range_mps: tuple[float, float] = (0.0, 4.0), legend: bool = True):
+    """Draw the top view of a scene and flights onto a given matplotlib Axes (see :func:`plot_top_view`).
 
     Args:
+        ax: The matplotlib Axes to draw on.
         scene: A :class:`cmrl_ti.sim.scene.Scene`.
-        path: PNG to write.
-        trajectories: Flown positions, each of shape (T, 2 or 3), metres.
-        speeds: Speed along each trajectory, shape (T,), m/s (colours the line).
+        trajectories: Flown positions, each of shape (T, 2 or 3), metres; rows that are not finite (NaN after
+            the end of a flight) are dropped.
+        speeds: Speed along each trajectory, shape (T,), m/s (colours the line; missing -> 0).
         failures: Per trajectory, True marks its end with a red circle.
         starts, goals: Per-flight endpoints when they differ from the scene's, shape (F, 3).
         polyline: Shortest path, shape (M, 2).
         path_label: Legend entry of the polyline.
+        title: Axes title; default names preset, radius and seed.
+        speed_range_mps: Colour scale of the speed (shared between panels so colours compare).
+        legend: Draw the start/goal legend.
+
+    Returns:
+        The last trajectory's ``LineCollection`` (a colour-bar mappable), or None when no flight was drawn.
     """
     plt = _plt()
     from matplotlib.collections import LineCollection, PatchCollection
     from matplotlib.patches import Circle, Rectangle
 
     lo, hi = scene.room_min_m, scene.room_max_m
-    fig, ax = plt.subplots(figsize=(4.5, 8.0), dpi=110)
     ax.add_patch(Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False, lw=1.5, color="k"))
     cyl = np.asarray(scene.cylinders_m).reshape(-1, 3)
     ax.add_collection(PatchCollection([Circle((x, y), r) for x, y, r in cyl], facecolor="0.35", edgecolor="0.1",
@@ -76,20 +81,25 @@ def plot_top_view(scene, path: str | Path, *, trajectories: Sequence[np.ndarray]
     ax.plot(thin[:, 0], thin[:, 1], ".", color="0.35", ms=2.5)
     if polyline is not None and len(polyline) > 1:
         ax.plot(polyline[:, 0], polyline[:, 1], "--", color="tab:green", lw=1.0, label=path_label or "shortest path")
+    norm = plt.Normalize(*speed_range_mps)
     line = None
     for k, traj in enumerate(trajectories):
-        traj = np.asarray(traj)
-        if len(traj) < 2:
+        traj = np.asarray(traj, dtype=np.float64)
+        if traj.ndim != 2 or traj.shape[1] not in (2, 3):
+            raise ValueError(f"trajectories[{k}]: expected shape (T, 2 or 3), got {traj.shape}")
+        sp = np.asarray(speeds[k], dtype=np.float64).reshape(-1) if k < len(speeds) else np.zeros(len(traj))
+        if len(sp) != len(traj):
+            raise ValueError(f"speeds[{k}]: expected {len(traj)} values (one per position), got {len(sp)}")
+        keep = np.isfinite(traj[:, :2]).all(axis=1)
+        if keep.sum() < 2:
             continue
+        traj, sp = traj[keep], np.nan_to_num(sp[keep])
         segs = np.stack([traj[:-1, :2], traj[1:, :2]], 1)
-        sp = np.asarray(speeds[k])[:-1] if k < len(speeds) else np.zeros(len(segs))
-        line = LineCollection(segs, cmap="viridis", norm=plt.Normalize(0.0, 4.0), lw=1.4)
-        line.set_array(sp)
+        line = LineCollection(segs, cmap="viridis", norm=norm, lw=1.4)
+        line.set_array(sp[:-1])
         ax.add_collection(line)
         if k < len(failures) and failures[k]:
             ax.plot(traj[-1, 0], traj[-1, 1], "o", mfc="none", mec="red", ms=9, mew=1.5)
-    if line is not None:
-        fig.colorbar(line, ax=ax, label="speed [m/s]", shrink=0.6)
     starts = np.asarray([scene.start_m] if starts is None else starts).reshape(-1, 3)
     goals = np.asarray([scene.goal_m] if goals is None else goals).reshape(-1, 3)
     ax.plot(starts[:, 0], starts[:, 1], "^", color="tab:blue", ms=7, ls="none", label="start")
@@ -99,8 +109,27 @@ def plot_top_view(scene, path: str | Path, *, trajectories: Sequence[np.ndarray]
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.legend(loc="lower right", fontsize=7)
+    if legend:
+        ax.legend(loc="lower right", fontsize=7)
     ax.set_title(title or f"{scene.preset}, radius {scene.radius_m:g} m, seed {scene.seed}", fontsize=9)
+    return line
+
+
+def plot_top_view(scene, path: str | Path, *, trajectories: Sequence[np.ndarray] = (),
+                  speeds: Sequence[np.ndarray] = (), failures: Sequence[bool] = (),
+                  starts: np.ndarray | None = None, goals: np.ndarray | None = None,
+                  polyline: np.ndarray | None = None, path_label: str | None = None,
+                  title: str | None = None) -> None:
+    """Top view of a scene: room, cylinders to scale, start, goal, optional flights coloured by speed.
+
+    A one-panel figure around :func:`draw_top_view`, which documents the arguments; ``path`` is the PNG to write.
+    """
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.5, 8.0), dpi=110)
+    line = draw_top_view(ax, scene, trajectories=trajectories, speeds=speeds, failures=failures, starts=starts,
+                         goals=goals, polyline=polyline, path_label=path_label, title=title)
+    if line is not None:
+        fig.colorbar(line, ax=ax, label="speed [m/s]", shrink=0.6)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

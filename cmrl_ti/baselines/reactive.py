@@ -52,6 +52,9 @@ class ReactiveController:
     def reset(self, mask: torch.Tensor) -> None:
         """Stateless: nothing to reset."""
 
+    def select(self, env_ids: torch.Tensor) -> None:
+        """Stateless: nothing to select."""
+
     def __call__(self, depth_m: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """Actions in [-1, 1] from depth ``(N, H, W)`` and the observation state ``(N, >=14)``. Shape: (N, 4)."""
         d = self.cfg.dynamics

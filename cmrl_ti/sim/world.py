@@ -66,9 +66,17 @@ class World:
         self._action_scale = torch.tensor([lim[0], lim[1], lim[2], cfg.dynamics.yaw_rate_limit_radps], **f32)
 
     # ------------------------------------------------------------------------------------------------------------------
-    def reset(self, env_ids: torch.Tensor | None = None, scene_ids: torch.Tensor | None = None) -> None:
+    def reset(self, env_ids: torch.Tensor | None = None, scene_ids: torch.Tensor | None = None, *,
+              start_m: torch.Tensor | None = None, goal_m: torch.Tensor | None = None) -> None:
         """Start new episodes for ``env_ids`` (all when None) in scenes ``scene_ids`` (random from the pool when
-        None): at rest at the start, facing the goal, with a fresh lag time constant."""
+        None): at rest at the start, facing the goal, with a fresh lag time constant.
+
+        Args:
+            env_ids: Environments to reset. Shape: (M,).
+            scene_ids: Pool index per reset environment. Shape: (M,).
+            start_m, goal_m: Explicit endpoints, shape (M, 3) each (evaluation); otherwise fresh random ones
+                (``scene.randomize_endpoints``) or each scene's own.
+        """
         if env_ids is None:
             env_ids = torch.arange(self.num_envs, device=self.device)
         env_ids = env_ids.to(self.device, torch.long)
@@ -81,7 +89,12 @@ class World:
         if int(scene_ids.min()) < 0 or int(scene_ids.max()) >= self.scenes.size:
             raise ValueError(f"scene_ids must lie in [0, {self.scenes.size}), got {scene_ids.tolist()}")
         self.env_scene[env_ids] = scene_ids.to(torch.int32)
-        if self.cfg.scene.randomize_endpoints:
+        if (start_m is None) != (goal_m is None):
+            raise ValueError("give both start_m and goal_m, or neither")
+        if start_m is not None:
+            start = start_m.to(self.device, torch.float32).reshape(m, 3)
+            goal = goal_m.to(self.device, torch.float32).reshape(m, 3)
+        elif self.cfg.scene.randomize_endpoints:
             start, goal = self._sample_endpoints(scene_ids)
         else:
             start, goal = self.scenes.start_m[scene_ids], self.scenes.goal_m[scene_ids]
@@ -119,6 +132,19 @@ class World:
             chosen = pts[torch.arange(len(scene_ids), device=self.device), first]
             out.append(torch.where(ok.any(1, keepdim=True), chosen, fallback[scene_ids]))
         return out[0], out[1]
+
+    def subset(self, env_ids: torch.Tensor) -> World:
+        """A new world holding copies of the state of ``env_ids`` (same scene pool and generator state).
+
+        Evaluation uses it to stop stepping environments whose flight has ended.
+        """
+        env_ids = env_ids.to(self.device, torch.long)
+        sub = World(self.cfg, self.scenes, num_envs=int(env_ids.numel()), device=self.device)
+        sub.generator.set_state(self.generator.get_state())
+        for name in ("pos_w", "vel_w", "acc_w", "euler_rad", "omega_b", "lag_s", "start_w", "goal_w", "path_m",
+                     "env_scene", "event"):
+            getattr(sub, name).copy_(getattr(self, name)[env_ids])
+        return sub
 
     # ------------------------------------------------------------------------------------------------------------------
     def scale_actions(self, actions: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,81 @@
+"""``cmrl eval``: the paper's evaluation protocol (or one scene file) for one or more policies."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from .common import CommandError, build_config, config_options
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval", parents=[config_options()], help="evaluate policies with the paper's protocol",
+        description="Fly every policy through identical scenes, starts and goals: each preset, each of its "
+                    "density radii, each repetition (a fresh layout), each flight. Writes results.json, "
+                    "flights.csv, table.md, density.png and trajectories.png to --out.")
+    p.add_argument("--policy", nargs="+", required=True, metavar="POLICY",
+                   help="policy folders (policies/cmrl ...) or built-in names (baseline/reactive)")
+    p.add_argument("--envs", default="all", help="all (the six test presets), nominal, or a comma list")
+    p.add_argument("--protocol", default="quick", choices=("quick", "full", "training"),
+                   help="quick: 2 repetitions x 50 flights; full: 8 x 500 (default quick)")
+    p.add_argument("--seed", type=int, default=0, help="protocol seed (layouts and endpoints derive from it)")
+    p.add_argument("--scene", help="fly this scene file instead of the protocol")
+    p.add_argument("--flights", type=int, default=None,
+                   help="flights per layout (default: the protocol's; with --scene: 1, its own start and goal)")
+    p.add_argument("--repetitions", type=int, default=None, help="override the protocol's repetitions")
+    p.add_argument("--batch-envs", type=int, default=4096, help="flights flown in parallel (default 4096)")
+    p.add_argument("--out", required=True, help="output folder, e.g. results/NAME")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from cmrl_ti import runtime
+    from cmrl_ti.evaluate.metrics import summarize
+    from cmrl_ti.evaluate.protocol import build_plan, make_protocol, parse_presets, plan_for_scene
+    from cmrl_ti.policy import camera_signature, read_manifest
+    from cmrl_ti.sim.scene import Scene
+
+    for name, value in (("--flights", args.flights), ("--repetitions", args.repetitions),
+                        ("--batch-envs", args.batch_envs)):
+        if value is not None and value < 1:
+            raise CommandError(f"{name} must be >= 1, got {value}")
+    cfg = build_config(args)
+    for spec in args.policy:  # fail before any work on a bad policy folder
+        if "/" in spec and not spec.startswith("baseline/"):
+            read_manifest(spec)
+    console = Console(stderr=True)
+    rt = runtime.init(args.device)
+    t0 = time.perf_counter()
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TimeRemainingColumn())
+    with Progress(*columns, console=console) as bar:
+        if args.scene:
+            plan = plan_for_scene(Scene.load(args.scene), cfg, flights=args.flights or 1, seed=args.seed)
+        else:
+            spec = make_protocol(args.protocol, parse_presets(args.envs), args.seed, repetitions=args.repetitions,
+                                 flights=args.flights)
+            task = bar.add_task("layouts and shortest paths", total=None)
+            plan = build_plan(spec, cfg, progress=lambda done, total: bar.update(task, completed=done, total=total))
+        tasks = {p: bar.add_task(f"flying {p}", total=plan.size) for p in args.policy}
+        from cmrl_ti.evaluate.runner import evaluate
+
+        rows, samples, timing = evaluate(args.policy, plan, cfg, rt.torch_device, batch_envs=args.batch_envs,
+                                         progress=lambda p, k: bar.advance(tasks[p], k))
+    timing.update(plan.timing_s)
+    timing["wall_s"] = time.perf_counter() - t0
+    summary = summarize(plan, rows, args.policy, camera_signature(cfg.camera) | {"sampling": cfg.camera.sampling})
+    from cmrl_ti.evaluate.report import format_table, write_report
+
+    paths = write_report(Path(args.out), summary, rows, samples)
+    paths["timing"] = Path(args.out) / "timing.json"
+    paths["timing"].write_text(json.dumps({k: round(v, 3) for k, v in timing.items()}, indent=2) + "\n")
+    print(format_table(summary))
+    print(f"\n{plan.size} flights x {len(args.policy)} policies in {timing['wall_s']:.1f} s -> "
+          + ", ".join(str(p) for p in paths.values()))
+    return 0

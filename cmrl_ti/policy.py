@@ -1,0 +1,146 @@
+"""Policies as evaluation, the dashboard and deployment see them: depth + state in, actions out.
+
+A policy is named either by a built-in name (``baseline/reactive``) or by a folder (``policies/cmrl``) holding
+``manifest.json``::
+
+    {"format": "cmrl-policy/1", "name": "cmrl", "kind": "...", "camera": {profile, width_px, height_px,
+     hfov_deg, max_range_m}, "files": {"relative/path": "<sha256>"}, "params": {...}, ...}
+
+Loading verifies every listed file's sha256 and refuses a folder whose camera does not match the run's camera
+(a policy sees the world through the resolution, FOV and range it was trained with). ``kind`` selects how
+the folder becomes a controller; the learned kinds register here as they ship.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import torch
+
+from .config import CameraConfig, Config
+
+POLICY_FORMAT = "cmrl-policy/1"
+MANIFEST = "manifest.json"
+CAMERA_KEYS = ("width_px", "height_px", "hfov_deg", "max_range_m")
+
+
+class PolicyError(ValueError):
+    """A policy name or folder cannot be used (missing, tampered, wrong camera, unknown kind)."""
+
+
+class Policy(Protocol):
+    """Batched controller: ``policy(depth_m (N, H, W), state (N, 14)) -> actions (N, 4)`` in [-1, 1]."""
+
+    name: str
+
+    def reset(self, mask: torch.Tensor) -> None:
+        """Forget the per-environment memory where ``mask`` (N,) is True (episode start)."""
+
+    def select(self, env_ids: torch.Tensor) -> None:
+        """Keep only the per-environment state of ``env_ids`` (the batch shrank to those, in that order)."""
+
+    def __call__(self, depth_m: torch.Tensor, state: torch.Tensor) -> torch.Tensor: ...
+
+
+def _reactive(cfg: Config, device: torch.device, params: dict[str, Any]) -> Policy:
+    from .baselines.reactive import ReactiveController
+
+    return ReactiveController(cfg, **params)
+
+
+BUILTIN: dict[str, Callable[[Config, torch.device, dict[str, Any]], Policy]] = {
+    "baseline/reactive": _reactive,
+}
+"""Policies that need no folder."""
+
+KINDS: dict[str, Callable[[Config, torch.device, dict[str, Any]], Policy]] = {
+    "reactive": _reactive,
+}
+"""Folder kinds: ``manifest["kind"]`` -> factory(cfg, device, params)."""
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def camera_signature(camera: CameraConfig) -> dict[str, Any]:
+    """What a policy's input depends on: profile name, resolution, FOV and range."""
+    return {"profile": camera.profile, **{k: getattr(camera, k) for k in CAMERA_KEYS}}
+
+
+def write_manifest(folder: str | Path, *, name: str, kind: str, camera: CameraConfig,
+                   params: dict[str, Any] | None = None, files: list[str] = (), **extra: Any) -> Path:
+    """Write ``manifest.json`` for a policy folder, hashing the listed files (paths relative to ``folder``)."""
+    folder = Path(folder)
+    manifest = {"format": POLICY_FORMAT, "name": name, "kind": kind, "camera": camera_signature(camera),
+                "params": params or {}, "files": {f: sha256_file(folder / f) for f in files}, **extra}
+    path = folder / MANIFEST
+    path.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def read_manifest(folder: str | Path) -> dict[str, Any]:
+    """Read and verify a policy folder's manifest (format and sha256 of every listed file)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise PolicyError(f"policy folder {folder} does not exist (built-in policies: {', '.join(BUILTIN)})")
+    path = folder / MANIFEST
+    if not path.is_file():
+        raise PolicyError(f"{folder} is not a policy folder: it has no {MANIFEST}")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise PolicyError(f"{path}: not valid JSON: {exc}") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != POLICY_FORMAT:
+        raise PolicyError(f"{path}: \"format\" must be {POLICY_FORMAT!r}")
+    for key in ("name", "kind", "camera", "files"):
+        if key not in manifest:
+            raise PolicyError(f"{path}: missing key {key!r}")
+    for rel, digest in manifest["files"].items():
+        f = folder / rel
+        if not f.is_file():
+            raise PolicyError(f"{folder}: file {rel} listed in {MANIFEST} is missing")
+        if sha256_file(f) != digest:
+            raise PolicyError(f"{folder}: file {rel} fails its sha256 check (modified or corrupted); "
+                              f"re-export the policy")
+    return manifest
+
+
+def check_camera(manifest: dict[str, Any], camera: CameraConfig, where: str) -> None:
+    """Refuse a policy trained for another camera, saying which profile it needs."""
+    want = manifest["camera"]
+    have = camera_signature(camera)
+    bad = [k for k in CAMERA_KEYS if k not in want or float(want[k]) != float(have[k])]
+    if bad:
+        raise PolicyError(
+            f"policy {where} was trained for camera profile {want.get('profile')!r} "
+            f"({want.get('width_px')}x{want.get('height_px')}, {want.get('hfov_deg')} deg, "
+            f"{want.get('max_range_m')} m); this run uses {have['profile']!r} "
+            f"({have['width_px']}x{have['height_px']}, {have['hfov_deg']} deg, {have['max_range_m']} m): "
+            f"pass --profile {want.get('profile')}")
+
+
+def load_policy(spec: str, cfg: Config, device: torch.device | str = "cpu") -> Policy:
+    """Build the policy named ``spec`` (built-in name or folder) for the camera and limits of ``cfg``."""
+    device = torch.device(device)
+    if spec in BUILTIN:
+        policy = BUILTIN[spec](cfg, device, {})
+        policy.name = spec
+        return policy
+    manifest = read_manifest(spec)
+    check_camera(manifest, cfg.camera, spec)
+    kind = manifest["kind"]
+    if kind not in KINDS:
+        raise PolicyError(f"policy {spec}: kind {kind!r} is not supported by this version "
+                          f"(supported: {', '.join(KINDS)})")
+    policy = KINDS[kind](cfg, device, dict(manifest.get("params", {})))
+    policy.name = spec
+    return policy

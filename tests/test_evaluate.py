@@ -1,0 +1,208 @@
+"""Evaluation: metrics on hand-built and flown flights, identical scenes across policies, the protocol end to end."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+
+import numpy as np
+import pytest
+import torch
+
+from cmrl_ti.config import Config, EpisodeConfig, SceneConfig
+from cmrl_ti.evaluate.metrics import aggregate
+from conftest import make_scene
+
+
+def row(**kw):
+    base = {"policy": "p", "preset": "small", "radius_m": 2.0, "repetition": 0, "flight": 0, "scene_seed": 1,
+            "start_x": 0.0, "start_y": 1.0, "start_z": 3.0, "goal_x": 0.0, "goal_y": 29.0, "goal_z": 3.0,
+            "shortest_path_m": 28.0, "outcome": "arrive", "success": True, "time_s": 14.0, "path_m": 28.0,
+            "mean_speed_mps": 2.0, "jerk_sum_mps2": 5.6, "end_distance_m": 0.3, "start_goal_distance_m": 28.0}
+    base.update(kw)
+    base["success"] = base["outcome"] == "arrive"
+    return base
+
+
+def test_aggregate_on_hand_built_flights():
+    rows = [
+        # repetition 0: a straight flight of known length and time, and a collision
+        row(repetition=0, flight=0),
+        row(repetition=0, flight=1, outcome="collision", time_s=3.0, path_m=6.0, mean_speed_mps=2.0,
+            end_distance_m=21.0),
+        # repetition 1: a detour 10 % longer in 16 s, and a timeout
+        row(repetition=1, flight=0, path_m=30.8, time_s=16.0, mean_speed_mps=30.8 / 16.0, jerk_sum_mps2=8.4),
+        row(repetition=1, flight=1, outcome="timeout", time_s=100.0, path_m=2.0, mean_speed_mps=0.02,
+            end_distance_m=26.0),
+    ]
+    a = aggregate(rows, radii_m=[2.0], repetitions=2)
+    assert a["success_rate"] == {"mean": 0.5, "std": 0.0, "per_repetition": [0.5, 0.5]}
+    assert a["collision_rate"] == 0.25 and a["timeout_rate"] == 0.25 and a["exceed_rate"] == 0.0
+    # Over the two successful flights only:
+    assert a["avg_speed_mps"] == pytest.approx((2.0 + 30.8 / 16.0) / 2)
+    assert a["path_excess"] == pytest.approx((0.0 + 0.1) / 2)
+    assert a["avg_goal_velocity_mps"] == pytest.approx((28 / 14 + 28 / 16) / 2)
+    assert a["energy"] == pytest.approx((5.6 / 28 + 8.4 / 28) / 2)
+    # Over all flights:
+    assert a["relative_end_distance"] == pytest.approx((0.3 + 21 + 0.3 + 26) / 4 / 28)
+    assert a["radii"]["2"]["flights"] == 4
+
+
+def test_success_rate_averages_radii_per_repetition_then_repetitions():
+    rows = [row(radius_m=1.8, repetition=0), row(radius_m=2.2, repetition=0, outcome="collision"),
+            row(radius_m=1.8, repetition=1), row(radius_m=2.2, repetition=1)]
+    a = aggregate(rows, radii_m=[1.8, 2.2], repetitions=2)
+    assert a["success_rate"]["per_repetition"] == [0.5, 1.0]
+    assert a["success_rate"]["mean"] == 0.75 and a["success_rate"]["std"] == 0.25
+    assert a["radii"]["2.2"]["success_rate"]["per_repetition"] == [0.0, 1.0]
+
+
+class StraightAhead:
+    """Accelerates toward the goal up to 2 m/s and holds altitude: a flight of known shape."""
+
+    name = "test/straight"
+
+    def __call__(self, depth_m, state):
+        v_fwd = state[:, 5:7].norm(dim=-1)
+        act = torch.zeros(state.shape[0], 4)
+        act[:, 0] = ((2.0 - v_fwd) * 2.0 / 4.0).clamp(-1, 1)
+        return act
+
+
+def fly_world(cylinders=(), n=1, max_episode_s=100.0):
+    from cmrl_ti.sim.scene_batch import pack_scenes
+    from cmrl_ti.sim.world import World
+
+    cfg = Config(scene=SceneConfig(randomize_endpoints=False), episode=EpisodeConfig(max_episode_s=max_episode_s))
+    return World(cfg, pack_scenes([make_scene(list(cylinders))]), num_envs=n)
+
+
+def test_flown_straight_flight_collision_and_timeout(rt):
+    from cmrl_ti.evaluate.flights import fly
+
+    rec = fly(fly_world(), StraightAhead(), record=[0])
+    assert rec.outcome == ["arrive"]
+    # Start (0, 1, 3), goal (0, 29, 3): arrival 0.4 m short of the goal, along a straight line.
+    assert rec.path_m[0] == pytest.approx(28.0 - 0.4, abs=0.06)
+    assert rec.end_distance_m[0] < 0.4
+    positions, speeds = rec.trajectories[0]
+    assert np.abs(positions[:, 0]).max() < 1e-3 and speeds.max() == pytest.approx(2.0, abs=0.05)
+    assert rec.time_s[0] == pytest.approx(rec.steps[0] * 0.1)
+    rec = fly(fly_world([[0.0, 10.0, 0.01]]), StraightAhead())
+    assert rec.outcome == ["collision"] and rec.path_m[0] == pytest.approx(9.0 - 0.16, abs=0.05)
+    rec = fly(fly_world(max_episode_s=3.0), lambda d, s: torch.zeros(s.shape[0], 4))
+    assert rec.outcome == ["timeout"] and rec.steps[0] == 30 and rec.path_m[0] == 0.0
+
+
+def test_compaction_gives_the_same_flights(rt):
+    from cmrl_ti.evaluate.flights import fly
+
+    w = fly_world([[0.5, 12.0, 0.5]], n=6)
+    starts = torch.tensor([[x, 1.0, 3.0] for x in (-6, -3, 0, 1, 3, 6)], dtype=torch.float32)
+    goals = starts + torch.tensor([0.0, 28.0, 0.0])
+    kw = dict(scene_ids=torch.zeros(6, dtype=torch.long), start_m=starts, goal_m=goals)
+    a = fly(w, StraightAhead(), compact_below=0.0, **kw)
+    b = fly(w, StraightAhead(), compact_below=0.99, **kw)
+    assert a.outcome == b.outcome and "collision" in a.outcome and "arrive" in a.outcome
+    assert np.array_equal(a.steps, b.steps) and np.allclose(a.path_m, b.path_m)
+    assert np.allclose(a.jerk_sum_mps2, b.jerk_sum_mps2)
+
+
+def test_protocol_is_deterministic_and_policies_fly_identical_scenes(rt, tmp_path):
+    from cmrl_ti.evaluate.protocol import build_plan, make_protocol
+    from cmrl_ti.evaluate.runner import evaluate
+    from cmrl_ti.policy import write_manifest
+
+    cfg = dataclasses.replace(Config(), episode=EpisodeConfig(max_episode_s=15.0))
+    spec = make_protocol("quick", ("ultra-small", "extra-large"), seed=3, repetitions=1, flights=3)
+    plan = build_plan(spec, cfg)
+    again = build_plan(spec, cfg)
+    assert np.array_equal(plan.start_m, again.start_m) and np.array_equal(plan.goal_m, again.goal_m)
+    assert [s.to_json_text() for s in plan.scenes] == [s.to_json_text() for s in again.scenes]
+    assert plan.size == 2 * 4 * 3 and len(plan.scenes) == 8
+    assert np.all(plan.shortest_path_m >= np.linalg.norm(plan.goal_m - plan.start_m, axis=1) - 1e-6)
+    folder = tmp_path / "slow-reactive"
+    folder.mkdir()
+    write_manifest(folder, name="slow", kind="reactive", camera=cfg.camera, params={"cruise_speed_mps": 1.0})
+    rows, samples, _ = evaluate(["baseline/reactive", str(folder)], plan, cfg, batch_envs=10)
+    by_policy = {p: [r for r in rows if r["policy"] == p] for p in ("baseline/reactive", str(folder))}
+    keys = ("preset", "radius_m", "repetition", "flight", "scene_seed", "start_x", "start_y", "goal_x", "goal_y",
+            "shortest_path_m")
+    a, b = by_policy.values()
+    assert len(a) == len(b) == plan.size
+    assert [tuple(r[k] for k in keys) for r in a] == [tuple(r[k] for k in keys) for r in b]
+    # The slower variant really flew differently (it is not the same policy twice).
+    assert np.mean([r["mean_speed_mps"] for r in b]) < np.mean([r["mean_speed_mps"] for r in a])
+    assert samples and all(len(s["positions_m"]) >= 2 for s in samples)
+
+
+def test_policy_folder_missing_or_for_another_camera_is_refused(rt, tmp_path):
+    from cmrl_ti.config import CAMERA_PROFILES
+    from cmrl_ti.policy import PolicyError, load_policy, write_manifest
+
+    cfg = Config()
+    with pytest.raises(PolicyError, match="does not exist"):
+        load_policy(str(tmp_path / "nope"), cfg)
+    folder = tmp_path / "paper-policy"
+    folder.mkdir()
+    (folder / "weights.bin").write_bytes(b"\x00" * 16)
+    write_manifest(folder, name="x", kind="reactive", camera=CAMERA_PROFILES["paper"], files=["weights.bin"])
+    with pytest.raises(PolicyError, match="trained for camera profile 'paper'.*--profile paper"):
+        load_policy(str(folder), cfg)
+    assert load_policy(str(folder), cfg.with_profile("paper")).name == str(folder)
+    (folder / "weights.bin").write_bytes(b"\x01" * 16)
+    with pytest.raises(PolicyError, match="sha256"):
+        load_policy(str(folder), cfg.with_profile("paper"))
+
+
+def test_eval_cli_writes_every_output_deterministically(rt, tmp_path, capsys):
+    from cmrl_ti.cli.main import main
+    from cmrl_ti.evaluate.report import validate_results
+
+    argv = ["eval", "--policy", "baseline/reactive", "--envs", "ultra-small,extra-large,mixed", "--repetitions", "1",
+            "--flights", "2", "--set", "episode.max_episode_s=20"]
+    assert main(argv + ["--out", str(tmp_path / "a")]) == 0
+    assert main(argv + ["--out", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert "Ultra-small" in out and "Success rate" in out
+    a = tmp_path / "a"
+    for name in ("results.json", "flights.csv", "table.md", "density.png", "trajectories.png"):
+        assert (a / name).stat().st_size > 0, name
+    assert (a / "results.json").read_bytes() == (tmp_path / "b" / "results.json").read_bytes()
+    summary = json.loads((a / "results.json").read_text())
+    validate_results(summary)
+    res = summary["results"]["baseline/reactive"]
+    assert set(res) == {"ultra-small", "extra-large", "mixed"}
+    assert res["mixed"]["flights"] == 4 * 2
+    import matplotlib.image as mpimg
+
+    for png in ("density.png", "trajectories.png"):
+        img = mpimg.imread(a / png)
+        assert img.ndim == 3 and img.std() > 0.05, png
+
+
+def test_eval_cli_flies_a_user_scene(rt, tmp_path):
+    from cmrl_ti.cli.main import main
+
+    scene = tmp_path / "mine.json"
+    scene.write_text(json.dumps({"format": "cmrl-scene/1", "cylinders": [[0.0, 12.0, 1.0], [3.0, 20.0, 0.02]],
+                                 "room": {"min_m": [-10, -2, 0], "max_m": [10, 38, 6]},
+                                 "start_m": [0, 1, 3], "goal_m": [0, 29, 3], "shortest_path_m": None}))
+    out = tmp_path / "scene-run"
+    assert main(["eval", "--policy", "baseline/reactive", "--scene", str(scene), "--flights", "3", "--out", str(out)]) == 0
+    summary = json.loads((out / "results.json").read_text())
+    assert summary["protocol"]["name"] == "scene"
+    assert summary["results"]["baseline/reactive"]["custom"]["flights"] == 3
+    assert (out / "trajectories.png").stat().st_size > 0
+
+
+def test_eval_cli_refuses_bad_policy_before_flying(rt, tmp_path, capsys):
+    from cmrl_ti.cli.main import main
+
+    assert main(["eval", "--policy", str(tmp_path / "missing"), "--out", str(tmp_path / "r")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+
