@@ -6,12 +6,14 @@ import argparse
 import platform
 import time
 
+from . import cmd_bench_ca
 from .common import build_config, config_options, print_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks (JSON on stdout)")
     bsub = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    cmd_bench_ca.register_bench(bsub)
     s = bsub.add_parser("sim", parents=[config_options()], help="simulator env-steps/s and render frames/s",
                         description="Times the full environment step (render + dynamics + collision + reward + "
                                     "observation, with auto-reset) and the renderer alone, and the same step with "

@@ -361,6 +361,107 @@ class EpisodeConfig:
         _check(self.max_episode_s > 0, "max_episode_s", "must be positive")
 
 
+# ----------------------------------------------------------------------------------------------------------------------
+# Representation (paper Section 3)
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class CollisionAwareConfig:
+    """Collision-aware (CA) preprocessing: edges -> back-projection -> inflation -> fusion with the raw depth."""
+
+    d_uav_m: float = 0.3
+    """Effective UAV size (twice the default body radius; the release used 0.2 m). Edge points grow into
+    spheres of diameter d_uav and the raw depth is pulled in by d_uav / 2."""
+    canny_low: int = 30
+    """Lower Canny threshold on the depth image scaled to 0-255 over the max range (release: 30)."""
+    canny_high: int = 50
+    """Upper Canny threshold (release: 50)."""
+    min_jump_ratio: float = 0.1
+    """An edge pixel is kept only where depth jumps by more than this fraction within its 3 x 3 neighbourhood:
+    a true discontinuity, not the smooth gradient of the floor at low resolution."""
+    snap_radius_px: int = 2
+    """Each edge pixel moves onto the obstacle side: to the pixel closest to it, within this radius, whose depth
+    is within ``1 + min_jump_ratio`` of the window's minimum (``min_jump_ratio = 0``: the minimum itself)."""
+
+    def __post_init__(self) -> None:
+        _check(self.d_uav_m > 0, "d_uav_m", f"must be positive, got {self.d_uav_m}")
+        _check(0 <= self.canny_low <= self.canny_high <= 255, "canny_low", "need 0 <= low <= high <= 255")
+        _check(self.min_jump_ratio >= 0, "min_jump_ratio", "must be >= 0")
+        _check(self.snap_radius_px >= 0, "snap_radius_px", "must be >= 0")
+
+
+@dataclass(frozen=True, kw_only=True)
+class VAEConfig:
+    """VAE: six convolutions + two linear heads (mu, log-variance), six transposed convolutions + sigmoid."""
+
+    latent_dim: int = 64
+    """n_z."""
+    lambda_kl: float = 1.0
+    """Weight of the KL term; the reconstruction term is the per-image summed squared error (release: summed
+    MSE with KL weight 1), so the two stay on the release's scale."""
+    learning_rate: float = 1e-3
+    """Adam learning rate (halved on plateau)."""
+    batch_size: int = 64
+    """Images per batch."""
+    max_epochs: int = 60
+    """Upper bound on epochs (early stopping usually ends sooner)."""
+    patience: int = 6
+    """Epochs without held-out improvement before stopping."""
+    val_fraction: float = 0.1
+    """Held-out fraction (split by episode)."""
+
+    def __post_init__(self) -> None:
+        _check(self.latent_dim >= 1, "latent_dim", "must be >= 1")
+        _check(self.lambda_kl >= 0, "lambda_kl", "must be >= 0")
+        _check(self.learning_rate > 0, "learning_rate", "must be positive")
+        _check(self.batch_size >= 1, "batch_size", "must be >= 1")
+        _check(self.max_epochs >= 1, "max_epochs", "must be >= 1")
+        _check(self.patience >= 1, "patience", "must be >= 1")
+        _check(0.0 < self.val_fraction < 1.0, "val_fraction", "must be in (0, 1)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class MemoryConfig:
+    """LSTM memory over VAE means, trained to reconstruct the frames at t - T and t."""
+
+    hidden_dim: int = 256
+    """LSTM hidden units."""
+    horizon_steps: int = 10
+    """T: the past frame reconstructed, in control steps (1 s at 10 Hz)."""
+    sequence_length: int = 32
+    """Training windows, in steps (truncated BPTT)."""
+    learning_rate: float = 1e-3
+    """Adam learning rate."""
+    batch_size: int = 32
+    """Sequences per batch."""
+    max_epochs: int = 40
+    """Upper bound on epochs."""
+    patience: int = 5
+    """Epochs without held-out improvement before stopping."""
+
+    def __post_init__(self) -> None:
+        _check(self.hidden_dim >= 1, "hidden_dim", "must be >= 1")
+        _check(self.horizon_steps >= 1, "horizon_steps", "must be >= 1")
+        _check(self.sequence_length > self.horizon_steps, "sequence_length", "must exceed horizon_steps")
+        _check(self.learning_rate > 0, "learning_rate", "must be positive")
+        _check(self.batch_size >= 1, "batch_size", "must be >= 1")
+        _check(self.max_epochs >= 1, "max_epochs", "must be >= 1")
+        _check(self.patience >= 1, "patience", "must be >= 1")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RepresentConfig:
+    """Everything the representation stage needs."""
+
+    ca: CollisionAwareConfig = field(default_factory=CollisionAwareConfig)
+    """CA preprocessing."""
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    """VAE."""
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    """LSTM memory."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class Config:
     """Everything one simulation run needs."""
@@ -379,6 +480,8 @@ class Config:
     """Reward terms."""
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
     """Episode limits."""
+    represent: RepresentConfig = field(default_factory=RepresentConfig)
+    """CA preprocessing, VAE and LSTM."""
     num_envs: int = 512
     """Parallel environments."""
     seed: int = 0

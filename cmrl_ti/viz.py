@@ -133,3 +133,53 @@ def plot_top_view(scene, path: str | Path, *, trajectories: Sequence[np.ndarray]
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+
+def save_depth_pairs_png(raw_m: np.ndarray, processed_m: np.ndarray, path: str | Path, max_range_m: float,
+                         titles: Sequence[str] | None = None,
+                         columns: tuple[str, str] = ("raw", "collision-aware"), max_pairs: int = 8) -> None:
+    """Write a grid of image pairs (e.g. raw and collision-aware depth side by side), four pairs per row.
+
+    Args:
+        raw_m: Left image of each pair. Shape: (H, W) or (N, H, W), metres; 0 or NaN (invalid) drawn black.
+        processed_m: Right image of each pair, same shape as ``raw_m``.
+        path: PNG to write.
+        max_range_m: Top of the shared colour scale.
+        titles: One title per pair (e.g. episode and step); default: the pair's index.
+        columns: Labels of the left and right image of every pair.
+        max_pairs: At most this many pairs (the first ones) are drawn.
+
+    Raises:
+        ValueError: the stacks differ in shape or are not (H, W) / (N, H, W), or ``titles`` is too short.
+    """
+    raw = np.asarray(raw_m, np.float32)
+    proc = np.asarray(processed_m, np.float32)
+    if raw.shape != proc.shape or raw.ndim not in (2, 3) or raw.size == 0:
+        raise ValueError(f"need two (H, W) or (N, H, W) stacks of one shape, got {raw.shape} and {proc.shape}")
+    if raw.ndim == 2:
+        raw, proc = raw[None], proc[None]
+    count = min(len(raw), max_pairs)
+    titles = [str(k) for k in range(count)] if titles is None else [str(t) for t in titles]
+    if len(titles) < count:
+        raise ValueError(f"need one title per pair ({count}), got {len(titles)}")
+    per_row = min(count, 4)
+    rows = (count + per_row - 1) // per_row
+    plt = _plt()
+    fig, axes = plt.subplots(rows, 2 * per_row, figsize=(2.0 * 2 * per_row + 1.0, 2.3 * rows), dpi=110,
+                             squeeze=False)
+    for ax in axes.flat:
+        ax.set_axis_off()
+    for k in range(count):
+        for c, img in enumerate((raw[k], proc[k])):
+            ax = axes[k // per_row, 2 * (k % per_row) + c]
+            rgb = depth_to_rgb(np.nan_to_num(img, nan=0.0), max_range_m)
+            ax.imshow(rgb, interpolation="nearest")
+            ax.set_title(f"{titles[k]}\n{columns[c]}" if c == 0 else f"\n{columns[c]}", fontsize=7)
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    scale = ScalarMappable(norm=Normalize(0.0, max_range_m), cmap="turbo_r")  # the colours of depth_to_rgb
+    fig.colorbar(scale, ax=axes, label="depth [m]", shrink=0.8)
+    fig.savefig(path)
+    plt.close(fig)

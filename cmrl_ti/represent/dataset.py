@@ -1,0 +1,242 @@
+"""Depth-sequence datasets: episodes recorded from parallel environments, stored as compressed shards.
+
+Layout of a dataset folder::
+
+    manifest.json        {"format": "cmrl-dataset/1", "frames", "episodes", "shards": [{"file", "frames",
+                          "episodes", "sha256"}], "camera", "config", "policy", "collect": {...}}
+    shard-00000.npz      one or more whole episodes, frames in time order
+
+Each shard holds, for T frames: ``raw_mm`` and ``ca_mm`` (T, H, W) uint16 depth in millimetres (0 = invalid, as
+real cameras report), ``state`` (T, 14) float32, ``action`` (T, 4) float32 (the action taken after the frame),
+``done`` (T,) bool (last frame of its episode), ``episode`` (T,) int64, ``step`` (T,) int32 (index in its
+episode) and ``scene_seed`` (T,) int64. Frame t of an episode is what the camera saw before action t.
+
+Writes are atomic: a shard is written to a temporary name and renamed, and the manifest (rewritten the same
+way after every shard) lists only complete shards with their sha256, so a run killed at any moment leaves a
+dataset that loads, without the shard that was being written; loading refuses a listed shard whose hash does
+not match.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+DATASET_FORMAT = "cmrl-dataset/1"
+MANIFEST = "manifest.json"
+MM_PER_M = 1000.0
+
+
+def to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """Metres -> uint16 millimetres (invalid and negative -> 0, capped at 65.535 m)."""
+    d = np.nan_to_num(np.asarray(depth_m, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    return np.clip(np.rint(d * MM_PER_M), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+
+
+def to_m(depth_mm: np.ndarray) -> np.ndarray:
+    """uint16 millimetres -> float32 metres."""
+    return np.asarray(depth_mm, np.float32) / MM_PER_M
+
+
+def _atomic_write_bytes(path: Path, write: Callable[[Any], None], suffix: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _sha256(path: Path) -> str:
+    from ..policy import sha256_file
+
+    return sha256_file(path)
+
+
+@dataclass
+class DepthDataset:
+    """A loaded dataset: arrays over all frames, episodes contiguous and in time order."""
+
+    raw_m: np.ndarray
+    """Raw depth. Shape: (T, H, W), float32 metres (0 = invalid)."""
+    ca_m: np.ndarray
+    """Collision-aware depth. Shape: (T, H, W), float32 metres."""
+    state: np.ndarray
+    """Shape: (T, 14)."""
+    action: np.ndarray
+    """Shape: (T, 4)."""
+    done: np.ndarray
+    """Shape: (T,), bool."""
+    episode: np.ndarray
+    """Shape: (T,), int64."""
+    step: np.ndarray
+    """Shape: (T,), int32."""
+    scene_seed: np.ndarray
+    """Shape: (T,), int64."""
+    manifest: dict[str, Any]
+
+    @property
+    def frames(self) -> int:
+        """Number of frames T."""
+        return len(self.step)
+
+    @property
+    def episodes(self) -> int:
+        """Number of distinct episodes."""
+        return len(np.unique(self.episode))
+
+
+class DatasetWriter:
+    """Buffers whole episodes and writes them in shards of about ``frames_per_shard`` frames."""
+
+    def __init__(self, out_dir: str | Path, *, manifest_extra: dict[str, Any], frames_per_shard: int = 2000) -> None:
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        if (self.out_dir / MANIFEST).exists():
+            raise FileExistsError(f"{self.out_dir} already holds a dataset; choose another --out or remove it")
+        self.frames_per_shard = frames_per_shard
+        self.manifest: dict[str, Any] = {"format": DATASET_FORMAT, "frames": 0, "episodes": 0, "shards": [],
+                                         **manifest_extra}
+        self._buffer: list[dict[str, np.ndarray]] = []
+        self._buffered = 0
+        self._next_episode = 0
+        self._write_manifest()
+
+    def add_episode(self, raw_m: np.ndarray, ca_m: np.ndarray, state: np.ndarray, action: np.ndarray,
+                    scene_seed: int) -> None:
+        """Queue one episode (T frames); flushes a shard when enough frames are buffered."""
+        t = len(raw_m)
+        done = np.zeros(t, bool)
+        done[-1] = True
+        self._buffer.append({"raw_mm": to_mm(raw_m), "ca_mm": to_mm(ca_m), "state": np.asarray(state, np.float32),
+                             "action": np.asarray(action, np.float32), "done": done,
+                             "episode": np.full(t, self._next_episode, np.int64),
+                             "step": np.arange(t, dtype=np.int32), "scene_seed": np.full(t, scene_seed, np.int64)})
+        self._next_episode += 1
+        self._buffered += t
+        if self._buffered >= self.frames_per_shard:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the buffered episodes as one shard and update the manifest."""
+        if not self._buffer:
+            return
+        arrays = {k: np.concatenate([e[k] for e in self._buffer]) for k in self._buffer[0]}
+        name = f"shard-{len(self.manifest['shards']):05d}.npz"
+        path = self.out_dir / name
+        _atomic_write_bytes(path, lambda f: np.savez_compressed(f, **arrays), ".npz")
+        self.manifest["shards"].append({"file": name, "frames": int(len(arrays["step"])),
+                                        "episodes": len(self._buffer), "sha256": _sha256(path)})
+        self.manifest["frames"] += int(len(arrays["step"]))
+        self.manifest["episodes"] += len(self._buffer)
+        self._buffer, self._buffered = [], 0
+        self._write_manifest()
+
+    def close(self) -> dict[str, Any]:
+        """Flush what is left and return the manifest."""
+        self.flush()
+        return self.manifest
+
+    def _write_manifest(self) -> None:
+        text = json.dumps(self.manifest, indent=2, sort_keys=True) + "\n"
+        _atomic_write_bytes(self.out_dir / MANIFEST, lambda f: f.write(text.encode()), ".json")
+
+
+def read_manifest(path: str | Path) -> dict[str, Any]:
+    """The manifest of a dataset folder (validated format)."""
+    folder = Path(path)
+    mpath = folder / MANIFEST
+    if not mpath.is_file():
+        raise FileNotFoundError(f"{folder} is not a dataset: no {MANIFEST} (make one with `cmrl dataset collect`)")
+    manifest = json.loads(mpath.read_text())
+    if manifest.get("format") != DATASET_FORMAT:
+        raise ValueError(f"{mpath}: \"format\" must be {DATASET_FORMAT!r}, got {manifest.get('format')!r}")
+    return manifest
+
+
+def load_dataset(path: str | Path, *, verify: bool = True) -> DepthDataset:
+    """Load every shard listed in the manifest (checking each one's sha256 when ``verify``)."""
+    folder = Path(path)
+    manifest = read_manifest(folder)
+    if not manifest["shards"]:
+        raise ValueError(f"{folder}: the dataset has no complete shard yet")
+    parts = []
+    for shard in manifest["shards"]:
+        f = folder / shard["file"]
+        if verify and (not f.is_file() or _sha256(f) != shard["sha256"]):
+            raise ValueError(f"{f}: missing or fails its sha256 check (truncated or modified shard)")
+        with np.load(f) as z:
+            parts.append({k: z[k] for k in z.files})
+    cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return DepthDataset(raw_m=to_m(cat["raw_mm"]), ca_m=to_m(cat["ca_mm"]), state=cat["state"],
+                        action=cat["action"], done=cat["done"], episode=cat["episode"], step=cat["step"],
+                        scene_seed=cat["scene_seed"], manifest=manifest)
+
+
+def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_steps: int | None = None,
+            progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Record ``episodes`` whole episodes from the parallel environments of ``world``.
+
+    Args:
+        world: A :class:`cmrl_ti.sim.world.World` (its episodes restart as they end).
+        policy: Depth + state -> actions (see :class:`cmrl_ti.policy.Policy`).
+        ca: Collision-aware processor, ``ca(depth_m (N, H, W)) -> (N, H, W)``.
+        episodes: Episodes to record (finished ones; episodes still running at the end are dropped).
+        writer: Destination.
+        max_steps: Episode time limit in steps (default: the configuration's).
+        progress: Called with 1 for every recorded episode.
+    """
+    from ..sim import dynamics
+    from ..task import navigation
+
+    cfg = world.cfg
+    n = world.num_envs
+    limit = int(max_steps or cfg.max_episode_steps)
+    world.reset()
+    if hasattr(policy, "reset"):
+        policy.reset(torch.ones(n, dtype=torch.bool, device=world.device))
+    buffers: list[dict[str, list]] = [{"raw": [], "ca": [], "state": [], "action": []} for _ in range(n)]
+    recorded = 0
+    while recorded < episodes:
+        depth = world.render()
+        state = navigation.observation(world, cfg.reward)
+        actions = policy(depth, state)
+        ca_m = ca(depth)
+        raw_np, ca_np = depth.cpu().numpy(), ca_m.cpu().numpy()
+        st_np, act_np = state.cpu().numpy(), actions.detach().cpu().numpy()
+        for e in range(n):
+            b = buffers[e]
+            b["raw"].append(raw_np[e].copy())
+            b["ca"].append(ca_np[e].copy())
+            b["state"].append(st_np[e].copy())
+            b["action"].append(act_np[e].copy())
+        event = world.step(actions)
+        lengths = torch.tensor([len(b["raw"]) for b in buffers], device=world.device)
+        ended = (event != dynamics.EVENT_NONE) | (lengths >= limit)
+        ids = ended.nonzero().flatten()
+        for e in ids.tolist():
+            if recorded < episodes:
+                b = buffers[e]
+                seed = int(world.scenes.scenes[int(world.env_scene[e])].seed) if world.scenes.scenes else 0
+                writer.add_episode(np.stack(b["raw"]), np.stack(b["ca"]), np.stack(b["state"]),
+                                   np.stack(b["action"]), seed)
+                recorded += 1
+                if progress is not None:
+                    progress(1)
+            buffers[e] = {"raw": [], "ca": [], "state": [], "action": []}
+        if len(ids):
+            world.reset(ids)
+            if hasattr(policy, "reset"):
+                policy.reset(ended)
+    return writer.close()

@@ -1,0 +1,284 @@
+"""The frozen depth feature extractor: one code path for PPO training, evaluation, the dashboard and deployment.
+
+``FrozenEncoder(depth_m (N, H, W), reset (N,)) -> features (N, F)`` implements ``task.vec_env.FeatureExtractor``:
+depth / max range (clipped, invalid 0) -> VAE mean (N, n_z) -> for the memory variants, zero the LSTM state of
+the environments whose episode restarted, then one LSTM step -> h (N, hidden). Nothing here is trained: the
+modules are in eval mode and run under ``torch.inference_mode``.
+
+Variants (paper Section 5.2 ablations; stage 1 of the pipeline uses ``random``):
+
+=========  ===========  ======  ==========================================================
+variant    VAE target   LSTM    features
+=========  ===========  ======  ==========================================================
+vanilla    raw          no      mu (n_z)
+carl       CA           no      mu (n_z)
+merl       raw          yes     h (hidden)
+cmrl       CA           yes     h (hidden)
+random     untrained    yes     h of a randomly initialised VAE encoder + LSTM (fixed seed)
+=========  ===========  ======  ==========================================================
+
+A saved encoder is a folder with ``encoder.pt`` (state dicts) and ``encoder.json`` (variant, target, resolution,
+range, sizes, horizon and a content hash over the weights and that config). Loading verifies the hash and
+refuses an encoder made for another resolution, range or variant.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..config import CameraConfig
+from .memory import Memory, State
+from .vae import VAE, normalize_depth
+
+ENCODER_FORMAT = "cmrl-encoder/1"
+WEIGHTS_FILE = "encoder.pt"
+CONFIG_FILE = "encoder.json"
+VARIANTS: dict[str, tuple[str | None, bool]] = {
+    "vanilla": ("raw", False),
+    "carl": ("ca", False),
+    "merl": ("raw", True),
+    "cmrl": ("ca", True),
+    "random": (None, True),
+}
+"""variant -> (VAE reconstruction target, uses the LSTM)."""
+
+
+def _state_dicts(vae: VAE, memory: Memory | None) -> dict[str, Any]:
+    return {"vae": vae.state_dict(), "memory": None if memory is None else memory.state_dict()}
+
+
+def content_hash(weights: dict[str, Any], config: dict[str, Any]) -> str:
+    """sha256 over every tensor (key order of each state dict; key name, then ``tensor.numpy().tobytes()``, C
+    order whatever the memory format) followed by the config as sorted-key JSON (without the hash itself)."""
+    h = hashlib.sha256()
+    for part in ("vae", "memory"):
+        for key, t in (weights.get(part) or {}).items():
+            h.update(f"{part}.{key}".encode())
+            h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    cfg = {k: v for k, v in config.items() if k != "content_sha256"}
+    h.update(json.dumps(cfg, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+class FrozenEncoder:
+    """Depth -> frozen VAE mean (-> LSTM hidden state), with per-environment state.
+
+    Args:
+        vae: Trained (or random) VAE; its resolution is the encoder's.
+        memory: LSTM memory, or ``None`` for the memoryless variants.
+        variant: One of :data:`VARIANTS`.
+        max_range_m: Camera range the VAE was trained with (depth is divided by it).
+        horizon_steps: T the memory was trained with (recorded only; ``None`` without a trained memory).
+        device: Torch device for the modules and the state.
+    """
+
+    def __init__(self, vae: VAE, memory: Memory | None, *, variant: str, max_range_m: float,
+                 horizon_steps: int | None = None, device: torch.device | str = "cpu") -> None:
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown encoder variant {variant!r}; known: {', '.join(VARIANTS)}")
+        target, uses_memory = VARIANTS[variant]
+        if uses_memory != (memory is not None):
+            raise ValueError(f"variant {variant!r} {'needs' if uses_memory else 'takes no'} LSTM memory")
+        if memory is not None and memory.latent_dim != vae.latent_dim:
+            raise ValueError(f"memory input {memory.latent_dim} != VAE latent size {vae.latent_dim}")
+        if max_range_m <= 0:
+            raise ValueError(f"max_range_m must be positive, got {max_range_m}")
+        self.device = torch.device(device)
+        # channels_last: oneDNN's fast path for these small convolutions on CPU (same numbers either way).
+        self.vae = vae.to(self.device, memory_format=torch.channels_last).eval().requires_grad_(False)
+        self.memory = None if memory is None else memory.to(self.device).eval().requires_grad_(False)
+        self.variant, self.target = variant, target
+        self.max_range_m = float(max_range_m)
+        self.horizon_steps = horizon_steps
+        self.height_px, self.width_px = vae.height_px, vae.width_px
+        self.feature_dim = memory.hidden_dim if memory is not None else vae.latent_dim
+        """F: hidden_dim with the LSTM, latent_dim without."""
+        self._state: State | None = None
+
+    # ------------------------------------------------------------------------------------------------------------------
+    @classmethod
+    def random(cls, height: int, width: int, max_range_m: float, seed: int, latent_dim: int = 64,
+               hidden_dim: int = 256, *, device: torch.device | str = "cpu") -> FrozenEncoder:
+        """The stage-1 encoder: a randomly initialised VAE encoder + LSTM, frozen, from a fixed seed."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            vae = VAE(height, width, latent_dim)
+            memory = Memory(latent_dim, hidden_dim)
+        return cls(vae, memory, variant="random", max_range_m=max_range_m, device=device)
+
+    @classmethod
+    def from_checkpoints(cls, vae_path: str | Path, memory_path: str | Path | None = None, *, variant: str,
+                         device: torch.device | str = "cpu") -> FrozenEncoder:
+        """Assemble an encoder from ``train_vae`` / ``train_memory`` outputs (``vae.pt``, ``memory.pt``)."""
+        from ..policy import sha256_file
+        from .training import load_memory, load_vae
+
+        if variant not in VARIANTS or variant == "random":
+            raise ValueError(f"variant must be one of vanilla, carl, merl, cmrl, got {variant!r}")
+        target, uses_memory = VARIANTS[variant]
+        vae, vmeta = load_vae(vae_path, device)
+        if vmeta.get("target", target) != target:
+            raise ValueError(f"{vae_path} reconstructs {vmeta['target']!r} images; variant {variant!r} needs "
+                             f"a VAE trained on {target!r} targets")
+        memory, horizon = None, None
+        if uses_memory:
+            if memory_path is None:
+                raise ValueError(f"variant {variant!r} needs a memory checkpoint (memory.pt)")
+            memory, mmeta = load_memory(memory_path, device)
+            if mmeta["vae_sha256"] != sha256_file(vae_path):
+                raise ValueError(f"{memory_path} was trained on another VAE than {vae_path}")
+            horizon = mmeta["horizon_steps"]
+        elif memory_path is not None:
+            raise ValueError(f"variant {variant!r} takes no memory, got {memory_path}")
+        return cls(vae, memory, variant=variant, max_range_m=vmeta["max_range_m"], horizon_steps=horizon,
+                   device=device)
+
+    # ------------------------------------------------------------------------------------------------------------------
+    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
+        """Features for ``depth_m`` Shape: (N, H, W) metres; ``reset`` (N,) bool marks episode starts.
+
+        Returns:
+            Shape: (N, F), a normal (non-inference) tensor on the encoder's device.
+        """
+        n = depth_m.shape[0]
+        if depth_m.dim() != 3 or tuple(depth_m.shape[1:]) != (self.height_px, self.width_px):
+            raise ValueError(f"depth must have shape (N, {self.height_px}, {self.width_px}) for this encoder, "
+                             f"got {tuple(depth_m.shape)}")
+        if reset.shape != (n,) or reset.dtype != torch.bool:
+            raise ValueError(f"reset must be a ({n},) bool tensor, got {tuple(reset.shape)} {reset.dtype}")
+        with torch.inference_mode():
+            x = normalize_depth(depth_m.to(self.device), self.max_range_m).unsqueeze(1)
+            mu = self.vae.encode_mu(x.contiguous(memory_format=torch.channels_last))
+            if self.memory is None:
+                feats = mu
+            else:
+                if self._state is None:
+                    self._state = self.memory.zero_state(n, self.device)
+                elif self._state[0].shape[1] != n:
+                    raise ValueError(f"the encoder holds state for {self._state[0].shape[1]} environments, got "
+                                     f"{n}: call select(env_ids) when the batch shrinks, or reset_all()")
+                keep = (~reset.to(self.device)).to(mu.dtype).view(1, n, 1)
+                state = (self._state[0] * keep, self._state[1] * keep)
+                feats, self._state = self.memory.step(mu, state)
+        return feats.clone()  # outside inference mode: a normal tensor that autograd code may use
+
+    def reset(self, mask: torch.Tensor) -> None:
+        """Zero the LSTM state of the environments where ``mask`` (N,) is True."""
+        if self._state is not None:
+            with torch.inference_mode():
+                keep = (~mask.to(self.device)).to(self._state[0].dtype).view(1, -1, 1)
+                self._state = (self._state[0] * keep, self._state[1] * keep)
+
+    def select(self, env_ids: torch.Tensor) -> None:
+        """Keep only the state of ``env_ids`` (long indices, in that order): the batch shrank to those."""
+        if self._state is not None:
+            with torch.inference_mode():
+                ids = env_ids.to(self.device)
+                self._state = (self._state[0][:, ids], self._state[1][:, ids])
+
+    def reset_all(self) -> None:
+        """Forget all state; the next call sizes it to its batch."""
+        self._state = None
+
+    # ------------------------------------------------------------------------------------------------------------------
+    def config(self) -> dict[str, Any]:
+        """What ``encoder.json`` records (without the hash)."""
+        return {"format": ENCODER_FORMAT, "variant": self.variant, "target": self.target,
+                "height_px": self.height_px, "width_px": self.width_px, "max_range_m": self.max_range_m,
+                "latent_dim": self.vae.latent_dim, "vae_channels": list(self.vae.channels),
+                "hidden_dim": None if self.memory is None else self.memory.hidden_dim,
+                "horizon_steps": self.horizon_steps, "feature_dim": self.feature_dim}
+
+    def save(self, folder: str | Path) -> Path:
+        """Write ``encoder.pt`` and ``encoder.json`` into ``folder`` (created); returns the folder."""
+        from .training import _atomic_save
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        weights = _state_dicts(self.vae, self.memory)
+        weights["vae"] = {k: v.contiguous() for k, v in weights["vae"].items()}  # plain layout on disk
+        cfg = self.config()
+        cfg["content_sha256"] = content_hash(weights, cfg)
+        _atomic_save(weights, folder / WEIGHTS_FILE)
+        (folder / CONFIG_FILE).write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n")
+        return folder
+
+    @classmethod
+    def load(cls, folder: str | Path, *, camera: CameraConfig, variant: str | None = None,
+             device: torch.device | str = "cpu") -> FrozenEncoder:
+        """Load a saved encoder for ``camera``; ``variant``, when given, must match the saved one.
+
+        Raises:
+            ValueError: missing files, a failed hash check, or a resolution / range / variant mismatch (the
+                message names both values).
+        """
+        folder = Path(folder)
+        cfg_path, w_path = folder / CONFIG_FILE, folder / WEIGHTS_FILE
+        if not cfg_path.is_file() or not w_path.is_file():
+            raise ValueError(f"{folder} is not an encoder folder: it needs {CONFIG_FILE} and {WEIGHTS_FILE}")
+        try:
+            cfg = json.loads(cfg_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{cfg_path}: not valid JSON: {exc}") from None
+        if cfg.get("format") != ENCODER_FORMAT:
+            raise ValueError(f"{cfg_path}: \"format\" must be {ENCODER_FORMAT!r}, got {cfg.get('format')!r}")
+        if (cfg["width_px"], cfg["height_px"]) != (camera.width_px, camera.height_px):
+            raise ValueError(f"encoder in {folder} was trained at {cfg['width_px']}x{cfg['height_px']}, the camera "
+                             f"is {camera.width_px}x{camera.height_px} (profile {camera.profile!r})")
+        if float(cfg["max_range_m"]) != float(camera.max_range_m):
+            raise ValueError(f"encoder in {folder} was trained with a max range of {cfg['max_range_m']} m, the "
+                             f"camera's is {camera.max_range_m} m (profile {camera.profile!r})")
+        if variant is not None and cfg["variant"] != variant:
+            raise ValueError(f"encoder in {folder} is variant {cfg['variant']!r}, expected {variant!r}")
+        try:
+            weights = torch.load(w_path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # a truncated or overwritten file: say which, not a zip error
+            raise ValueError(f"{w_path} cannot be read ({exc}); the encoder folder is corrupted") from None
+        if content_hash(weights, cfg) != cfg.get("content_sha256"):
+            raise ValueError(f"encoder in {folder} fails its content hash check (weights or {CONFIG_FILE} were "
+                             f"modified); re-export it")
+        vae = VAE(cfg["height_px"], cfg["width_px"], cfg["latent_dim"], channels=tuple(cfg["vae_channels"]))
+        vae.load_state_dict(weights["vae"])
+        memory = None
+        if cfg["hidden_dim"] is not None:
+            memory = Memory(cfg["latent_dim"], cfg["hidden_dim"])
+            memory.load_state_dict(weights["memory"])
+        return cls(vae, memory, variant=cfg["variant"], max_range_m=cfg["max_range_m"],
+                   horizon_steps=cfg["horizon_steps"], device=device)
+
+
+def bench_encoder(num_envs: int = 512, height: int = 64, width: int = 64, steps: int = 50, *,
+                  max_range_m: float = 10.0, warmup: int = 5, device: torch.device | str = "cpu") -> dict[str, Any]:
+    """Env-steps per second of the frozen encoder: VAE mean alone and VAE mean + LSTM step.
+
+    Random weights (speed does not depend on them) and random depth; about 1 % of the environments reset per
+    step, as in training. Returns counts, rates (``mu_steps_per_s``, ``mu_lstm_steps_per_s``) and milliseconds
+    per batched step.
+    """
+    gen = torch.Generator().manual_seed(0)
+    full = FrozenEncoder.random(height, width, max_range_m, seed=0, device=device)
+    mu_only = FrozenEncoder(full.vae, None, variant="carl", max_range_m=max_range_m, device=device)
+    depth = (torch.rand(steps + warmup, num_envs, height, width, generator=gen) * max_range_m).to(device)
+    resets = (torch.rand(steps + warmup, num_envs, generator=gen) < 0.01).to(device)
+    out: dict[str, Any] = {"num_envs": num_envs, "height_px": height, "width_px": width, "steps": steps,
+                           "threads": torch.get_num_threads(), "device": str(device)}
+    for name, enc in (("mu", mu_only), ("mu_lstm", full)):
+        for i in range(warmup):
+            enc(depth[i], resets[i])
+        if torch.device(device).type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for i in range(warmup, warmup + steps):
+            enc(depth[i], resets[i])
+        if torch.device(device).type == "cuda":
+            torch.cuda.synchronize()
+        dt = time.perf_counter() - t0
+        out[f"{name}_steps_per_s"] = num_envs * steps / dt
+        out[f"{name}_ms_per_step"] = 1e3 * dt / steps
+    return out

@@ -1,0 +1,117 @@
+"""The LSTM memory of CMRL (paper Section 3.3): VAE means in, a 256-unit hidden state out.
+
+A one-layer LSTM runs over the sequence of VAE means ``mu_t``; a linear head maps each hidden state ``h_t`` to
+two predicted latents, ``z~_{t-T}`` (the frame T steps ago) and ``z~_t`` (the current frame). Both are decoded
+by the frozen VAE decoder and compared with the corresponding (CA) target images (:func:`memory_loss`). The
+release's head had a third, untrained "future" output; it is left out. At policy time only ``h_t`` is used,
+carried from step to step and zeroed at episode start (:meth:`Memory.step`).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import nn
+
+State = tuple[torch.Tensor, torch.Tensor]
+"""LSTM state ``(h, c)``, each Shape: (1, N, hidden_dim) (the ``nn.LSTM`` layout)."""
+
+
+class Memory(nn.Module):
+    """LSTM over VAE means with a past/current latent prediction head.
+
+    Args:
+        latent_dim: n_z, the VAE latent size (input size).
+        hidden_dim: LSTM hidden units (paper: 256).
+    """
+
+    def __init__(self, latent_dim: int = 64, hidden_dim: int = 256) -> None:
+        super().__init__()
+        if latent_dim < 1 or hidden_dim < 1:
+            raise ValueError(f"latent_dim and hidden_dim must be >= 1, got {latent_dim}, {hidden_dim}")
+        self.latent_dim, self.hidden_dim = latent_dim, hidden_dim
+        self.lstm = nn.LSTM(latent_dim, hidden_dim, num_layers=1, batch_first=True)
+        self.head = nn.Linear(hidden_dim, 2 * latent_dim)
+
+    def forward(self, mu_seq: torch.Tensor, state: State | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, State]:
+        """Run over a batch of sequences.
+
+        Args:
+            mu_seq: VAE means. Shape: (B, L, n_z).
+            state: Initial ``(h, c)``, each (1, B, hidden); ``None`` starts from zeros.
+
+        Returns:
+            ``(h_seq (B, L, hidden), z_past (B, L, n_z), z_now (B, L, n_z), state)``: ``z_past[:, k]`` predicts
+            the latent of the frame T steps before step k, ``z_now[:, k]`` that of step k.
+        """
+        if mu_seq.dim() != 3 or mu_seq.shape[-1] != self.latent_dim:
+            raise ValueError(f"mu_seq must have shape (B, L, {self.latent_dim}), got {tuple(mu_seq.shape)}")
+        h_seq, state = self.lstm(mu_seq, state)
+        z_past, z_now = self.head(h_seq).split(self.latent_dim, dim=-1)
+        return h_seq, z_past, z_now, state
+
+    def step(self, mu: torch.Tensor, state: State | None) -> tuple[torch.Tensor, State]:
+        """One online step. ``mu`` Shape: (N, n_z); returns ``h`` (N, hidden) and the new state."""
+        out, state = self.lstm(mu.unsqueeze(1), state)
+        return out.squeeze(1), state
+
+    def zero_state(self, n: int, device: torch.device | str | None = None) -> State:
+        """A zero ``(h, c)`` for ``n`` sequences."""
+        device = device if device is not None else self.head.weight.device
+        z = torch.zeros(1, n, self.hidden_dim, device=device)
+        return z, z.clone()
+
+
+def _check_frozen(decoder: Callable[[torch.Tensor], torch.Tensor]) -> None:
+    owner = decoder if isinstance(decoder, nn.Module) else getattr(decoder, "__self__", None)
+    if isinstance(owner, nn.Module) and any(p.requires_grad for p in owner.parameters()):
+        raise ValueError("memory_loss needs the frozen VAE decoder: call vae.requires_grad_(False) first "
+                         "(the paper trains the LSTM against a fixed decoder)")
+
+
+def _masked_sse(x_hat: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    sse = (x_hat - target).pow(2).reshape(mask.shape[0], -1).sum(1)
+    return (sse * mask).sum() / mask.sum().clamp_min(1)
+
+
+def memory_loss(decoder: Callable[[torch.Tensor], torch.Tensor], z_past: torch.Tensor, z_now: torch.Tensor,
+                target_past: torch.Tensor, target_now: torch.Tensor, past_valid_mask: torch.Tensor, *,
+                now_valid_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """L_LSTM = SSE(I_t, I^_t) + SSE(I_{t-T}, I^_{t-T}) (paper eq. for L_LSTM), with the past term masked.
+
+    Both predicted latents are decoded by ``decoder`` (the VAE's ``decode``), whose parameters must be frozen:
+    no gradient reaches the decoder, but gradients flow through it into the latents and the LSTM. Each term is
+    the squared error summed over the pixels of a frame and averaged over the valid steps. The past term counts
+    only steps whose frame T steps earlier exists (``past_valid_mask``): the release trained on zero padding
+    before the episode start, which teaches the LSTM to "remember" blank frames; here those steps are skipped.
+
+    Args:
+        decoder: Latents (M, n_z) -> images (M, 1, H, W).
+        z_past: Predicted past latents. Shape: (B, L, n_z).
+        z_now: Predicted current latents. Shape: (B, L, n_z).
+        target_past: Target images of step t - T. Shape: (B, L, H, W) or (B, L, 1, H, W), in [0, 1].
+        target_now: Target images of step t, same shape.
+        past_valid_mask: True where t - T lies inside the episode. Shape: (B, L) bool.
+        now_valid_mask: True where step t exists (False on padding of short episodes); default all True.
+
+    Returns:
+        ``(total, past_term, now_term)``, scalars; ``total = past_term + now_term``.
+    """
+    _check_frozen(decoder)
+    b, L, nz = z_now.shape
+    if z_past.shape != z_now.shape:
+        raise ValueError(f"z_past {tuple(z_past.shape)} and z_now {tuple(z_now.shape)} differ in shape")
+    if past_valid_mask.shape != (b, L):
+        raise ValueError(f"past_valid_mask must have shape {(b, L)}, got {tuple(past_valid_mask.shape)}")
+    if target_now.shape[:2] != (b, L) or target_past.shape != target_now.shape:
+        raise ValueError(f"targets must have shape ({b}, {L}, [1,] H, W), got {tuple(target_past.shape)} and "
+                         f"{tuple(target_now.shape)}")
+    now_mask = torch.ones_like(past_valid_mask) if now_valid_mask is None else now_valid_mask
+    h, w = target_now.shape[-2:]
+    x_hat = decoder(torch.cat([z_past, z_now], 0).reshape(2 * b * L, nz)).reshape(2, b * L, h, w)
+    past = _masked_sse(x_hat[0], target_past.reshape(b * L, h, w),
+                       (past_valid_mask & now_mask).reshape(-1).to(x_hat.dtype))
+    now = _masked_sse(x_hat[1], target_now.reshape(b * L, h, w), now_mask.reshape(-1).to(x_hat.dtype))
+    return past + now, past, now

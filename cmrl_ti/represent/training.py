@@ -1,0 +1,420 @@
+"""Fitting the VAE and the LSTM memory (paper Sections 3.2-3.3) from in-memory frame arrays.
+
+Frames arrive as arrays (loading a dataset folder is ``represent/dataset.py``'s job): raw depth and its target
+(CA or raw) in metres, Shape: (N, H, W), plus each frame's episode id and step within the episode. Both stages
+hold out whole episodes (consecutive frames are nearly identical, so a frame-level split would leak), use Adam
+with the learning rate halved on a validation plateau, stop early, and keep the best checkpoint. With the same
+``seed`` both stages hold out the same episodes, and a CPU run repeats bit for bit.
+
+Checkpoints (written atomically: temporary file + ``os.replace``):
+
+- ``vae.pt``: ``{"format": "cmrl-vae/1", "state_dict", "meta": {height_px, width_px, latent_dim, channels,
+  layout, max_range_m, **meta_extra}, "config", "metrics"}``;
+- ``memory.pt``: ``{"format": "cmrl-memory/1", "state_dict", "meta": {latent_dim, hidden_dim, horizon_steps,
+  sequence_length, height_px, width_px, max_range_m, vae_sha256, vae_meta}, "config", "metrics"}``.
+
+TensorBoard logs go to ``out_dir/tb`` (``vae/*`` and ``memory/*`` scalars, ``vae/input_target_recon`` grids).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from torch.utils.tensorboard import SummaryWriter
+
+from ..config import MemoryConfig, VAEConfig, to_dict
+from ..policy import sha256_file
+from .memory import Memory, memory_loss
+from .vae import VAE, normalize_depth, vae_loss
+
+VAE_FORMAT = "cmrl-vae/1"
+MEMORY_FORMAT = "cmrl-memory/1"
+GRID_IMAGES = 8
+"""Validation frames shown in the TensorBoard image grid."""
+EVAL_BATCH = 256
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Data plumbing
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _check_frames(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray,
+                  step: np.ndarray | None = None) -> None:
+    if raw_m.ndim != 3:
+        raise ValueError(f"raw_m must have shape (N, H, W), got {raw_m.shape}")
+    if target_m.shape != raw_m.shape:
+        raise ValueError(f"target_m {target_m.shape} and raw_m {raw_m.shape} differ in shape")
+    for name, a in (("episode", episode), ("step", step)):
+        if a is not None and a.shape != (raw_m.shape[0],):
+            raise ValueError(f"{name} must have shape ({raw_m.shape[0]},), got {a.shape}")
+
+
+def split_by_episode(episode: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Held-out split of whole episodes: ``(train_episode_ids, val_episode_ids)``, sorted.
+
+    At least one episode goes to each side; raises ``ValueError`` with fewer than two episodes.
+    """
+    ids = np.unique(episode)
+    if ids.size < 2:
+        raise ValueError(f"need at least 2 episodes to hold one out for validation, got {ids.size}")
+    n_val = min(max(1, int(round(val_fraction * ids.size))), ids.size - 1)
+    perm = np.random.default_rng(seed).permutation(ids)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+@dataclass(frozen=True)
+class Windows:
+    """Training sequences for the LSTM, as indices into the frame arrays. Shapes: (W, L) unless noted."""
+
+    now_idx: np.ndarray
+    """Frame of each window position (padding positions repeat the episode's last frame)."""
+    past_idx: np.ndarray
+    """Frame T steps earlier in the same episode (possibly before the window start); arbitrary where invalid."""
+    past_valid: np.ndarray
+    """True where the frame T steps earlier exists: absolute step - T >= the episode's first step (0)."""
+    now_valid: np.ndarray
+    """False on the padding of episodes shorter than the window."""
+    episode: np.ndarray
+    """Shape: (W,), the episode of each window."""
+    start_step: np.ndarray
+    """Shape: (W,), absolute step of each window's first position."""
+
+
+def cut_windows(episode: np.ndarray, step: np.ndarray, sequence_length: int, horizon_steps: int, *,
+                stride: int | None = None) -> Windows:
+    """Cut every episode into windows of ``sequence_length`` steps.
+
+    Frames are ordered by episode, then step; steps within an episode must be consecutive. Windows start every
+    ``stride`` steps (default: ``sequence_length``, no overlap), plus one window aligned to the episode's end
+    so that no frame is left out; an episode shorter than a window gives one padded window. The LSTM starts
+    each window from a zero state, and position k of a window that starts at step s has a valid past iff
+    ``s + k - T`` is a recorded step of its episode; its past target is that frame, gathered by index.
+    """
+    L, T = int(sequence_length), int(horizon_steps)
+    stride = L if stride is None else int(stride)
+    if L < 1 or T < 1 or stride < 1:
+        raise ValueError(f"sequence_length, horizon_steps and stride must be >= 1, got {L}, {T}, {stride}")
+    order = np.lexsort((step, episode))
+    ep_sorted, st_sorted = episode[order], step[order]
+    cuts = np.flatnonzero(np.diff(ep_sorted)) + 1
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("now", "past", "pv", "nv", "ep", "start")}
+    for a, b in zip(np.r_[0, cuts], np.r_[cuts, ep_sorted.size]):
+        steps = st_sorted[a:b]
+        if np.any(np.diff(steps) != 1):
+            raise ValueError(f"episode {ep_sorted[a]}: steps must be consecutive without duplicates "
+                             f"(got {steps[:8].tolist()}...)")
+        n = b - a
+        starts = list(range(0, max(n - L, 0) + 1, stride))
+        if starts[-1] + L < n:
+            starts.append(n - L)
+        pos = np.asarray(starts)[:, None] + np.arange(L)[None, :]
+        past = pos - T
+        out["now"].append(order[a + np.minimum(pos, n - 1)])
+        out["past"].append(order[a + np.clip(past, 0, n - 1)])
+        out["nv"].append(pos < n)
+        out["pv"].append((past >= 0) & (pos < n))
+        out["ep"].append(np.full(len(starts), ep_sorted[a]))
+        out["start"].append(steps[0] + np.asarray(starts))
+    cat = {k: np.concatenate(v) for k, v in out.items()}
+    return Windows(now_idx=cat["now"], past_idx=cat["past"], past_valid=cat["pv"], now_valid=cat["nv"],
+                   episode=cat["ep"], start_step=cat["start"])
+
+
+def _frames(depth: torch.Tensor, idx: torch.Tensor, max_range_m: float, flip: torch.Tensor | None,
+            device: torch.device) -> torch.Tensor:
+    """Normalised frames ``depth[idx]`` with an optional per-leading-row horizontal flip. Shape: idx.shape + (H, W)."""
+    x = normalize_depth(depth[idx].to(device), max_range_m)
+    if flip is not None:
+        f = flip.to(device).view(flip.shape + (1,) * (x.dim() - flip.dim()))
+        x = torch.where(f, x.flip(-1), x)
+    return x
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def _seeded(seed: int, device: torch.device) -> Iterator[torch.Generator]:
+    """Seed torch inside a forked RNG (the caller's global RNG is untouched); yields a CPU generator."""
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(seed)
+        yield torch.Generator().manual_seed(seed)
+
+
+def _progress(enabled: bool) -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TextColumn("{task.fields[info]}"), disable=not enabled)
+
+
+def load_vae(path: str | Path, device: torch.device | str = "cpu") -> tuple[VAE, dict[str, Any]]:
+    """Rebuild a VAE from ``vae.pt``; returns ``(vae in eval mode, meta)``."""
+    ckpt = torch.load(Path(path), map_location=device, weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != VAE_FORMAT:
+        raise ValueError(f"{path} is not a VAE checkpoint (format {VAE_FORMAT!r})")
+    meta = ckpt["meta"]
+    vae = VAE(meta["height_px"], meta["width_px"], meta["latent_dim"], channels=tuple(meta["channels"]))
+    vae.load_state_dict(ckpt["state_dict"])
+    return vae.to(device).eval(), meta
+
+
+def load_memory(path: str | Path, device: torch.device | str = "cpu") -> tuple[Memory, dict[str, Any]]:
+    """Rebuild the LSTM memory from ``memory.pt``; returns ``(memory in eval mode, meta)``."""
+    ckpt = torch.load(Path(path), map_location=device, weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != MEMORY_FORMAT:
+        raise ValueError(f"{path} is not a memory checkpoint (format {MEMORY_FORMAT!r})")
+    meta = ckpt["meta"]
+    memory = Memory(meta["latent_dim"], meta["hidden_dim"])
+    memory.load_state_dict(ckpt["state_dict"])
+    return memory.to(device).eval(), meta
+
+
+def _idx(episode: np.ndarray, ids: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.flatnonzero(np.isin(episode, ids)))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# VAE
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _vae_eval(vae: VAE, raw: torch.Tensor, tgt: torch.Tensor, idx: torch.Tensor, max_range_m: float,
+              lambda_kl: float, device: torch.device) -> dict[str, float]:
+    vae.eval()
+    sums = np.zeros(3)
+    with torch.inference_mode():
+        for i in range(0, len(idx), EVAL_BATCH):
+            b = idx[i:i + EVAL_BATCH]
+            x, y = (_frames(a, b, max_range_m, None, device)[:, None] for a in (raw, tgt))
+            x_hat, mu, logvar = vae(x)
+            sums += len(b) * np.array([float(v) for v in vae_loss(x_hat, y, mu, logvar, lambda_kl)])
+    total, recon, kl = (float(v) for v in sums / max(len(idx), 1))
+    return {"loss": total, "recon": recon, "kl": kl}
+
+
+def _image_grid(vae: VAE, raw: torch.Tensor, tgt: torch.Tensor, idx: torch.Tensor, max_range_m: float,
+                device: torch.device) -> torch.Tensor:
+    """Rows of ``input | target | reconstruction``. Shape: (1, rows * H, 3 * W)."""
+    vae.eval()
+    with torch.inference_mode():
+        x, y = (_frames(a, idx, max_range_m, None, device)[:, None] for a in (raw, tgt))
+        grid = torch.cat([x, y, vae(x)[0]], dim=-1)
+    n, _, h, w3 = grid.shape
+    return grid.permute(1, 0, 2, 3).reshape(1, n * h, w3).cpu()
+
+
+def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_range_m: float, cfg: VAEConfig,
+              out_dir: str | Path, *, device: torch.device | str = "cpu", seed: int = 0, progress: bool = True,
+              log_images_every: int = 1, meta_extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Fit the VAE: raw depth in, ``target_m`` (CA or raw) reconstructed; writes ``out_dir/vae.pt``.
+
+    Args:
+        raw_m: Raw depth, metres. Shape: (N, H, W) float32 (0 = invalid).
+        target_m: Reconstruction target (CA or raw), metres, same shape.
+        episode: Episode id of each frame. Shape: (N,).
+        max_range_m: Camera range; depth is divided by it and clipped to [0, 1].
+        cfg: VAE hyperparameters (latent size, KL weight, Adam, batch, epochs, patience, held-out fraction).
+        out_dir: Output folder (``vae.pt``, ``tb/``).
+        device: Torch device.
+        seed: Seed for initialisation, split, shuffling, flips and the reparameterisation noise.
+        progress: Show a rich progress bar.
+        log_images_every: Epochs between TensorBoard image grids (0: none).
+        meta_extra: Merged into the checkpoint's ``meta`` (e.g. ``{"target": "ca"}``).
+
+    Returns:
+        Metrics: ``best_val_loss``, ``best_epoch``, ``val_recon``, ``val_kl``, ``val_recon_mse_m2`` (per-pixel
+        squared error of the best checkpoint, metres^2), ``epochs``, ``wall_s``, frame and episode counts, ``path``.
+    """
+    _check_frames(raw_m, target_m, episode)
+    t0 = time.perf_counter()
+    device, out_dir = torch.device(device), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _, h, w = raw_m.shape
+    raw = torch.from_numpy(np.ascontiguousarray(raw_m, dtype=np.float32))
+    tgt = torch.from_numpy(np.ascontiguousarray(target_m, dtype=np.float32))
+    train_ep, val_ep = split_by_episode(episode, cfg.val_fraction, seed)
+    train_idx, val_idx = _idx(episode, train_ep), _idx(episode, val_ep)
+    path = out_dir / "vae.pt"
+    meta = {"height_px": h, "width_px": w, "latent_dim": cfg.latent_dim, "max_range_m": float(max_range_m),
+            **(meta_extra or {})}
+    best: dict[str, Any] = {"loss": float("inf"), "epoch": -1}
+    with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, _progress(progress) as bar:
+        vae = VAE(h, w, cfg.latent_dim).to(device)
+        meta.update(channels=list(vae.channels), layout=vae.layout)
+        opt = torch.optim.Adam(vae.parameters(), lr=cfg.learning_rate)
+        # Halve the rate well before early stopping gives up (release: halve on plateau).
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, cfg.patience // 3))
+        task = bar.add_task("VAE", total=cfg.max_epochs, info="")
+        stale, epoch = 0, 0
+        for epoch in range(cfg.max_epochs):
+            vae.train()
+            perm = train_idx[torch.randperm(len(train_idx), generator=gen)]
+            sums = np.zeros(3)
+            for i in range(0, len(perm), cfg.batch_size):
+                b = perm[i:i + cfg.batch_size]
+                flip = torch.rand(len(b), generator=gen) < 0.5  # same flip on input and target
+                x, y = (_frames(a, b, max_range_m, flip, device)[:, None] for a in (raw, tgt))
+                x_hat, mu, logvar = vae(x)
+                total, recon, kl = vae_loss(x_hat, y, mu, logvar, cfg.lambda_kl)
+                opt.zero_grad(set_to_none=True)
+                total.backward()
+                opt.step()
+                sums += len(b) * np.array([total.item(), recon.item(), kl.item()])
+            train = dict(zip(("loss", "recon", "kl"), (float(v) for v in sums / len(perm))))
+            val = _vae_eval(vae, raw, tgt, val_idx, max_range_m, cfg.lambda_kl, device)
+            lr = opt.param_groups[0]["lr"]
+            for k in ("loss", "recon", "kl"):
+                writer.add_scalar(f"vae/train_{k}", train[k], epoch)
+                writer.add_scalar(f"vae/val_{k}", val[k], epoch)
+            writer.add_scalar("vae/lr", lr, epoch)
+            if log_images_every > 0 and epoch % log_images_every == 0:
+                writer.add_image("vae/input_target_recon",
+                                 _image_grid(vae, raw, tgt, val_idx[:GRID_IMAGES], max_range_m, device), epoch)
+            sched.step(val["loss"])
+            if val["loss"] < best["loss"]:
+                best = {**val, "epoch": epoch}
+                stale = 0
+                _atomic_save({"format": VAE_FORMAT, "state_dict": vae.state_dict(), "meta": meta,
+                              "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, path)
+            else:
+                stale += 1
+            bar.update(task, advance=1, info=f"train {train['loss']:.1f}  val {val['loss']:.1f}  lr {lr:.1e}")
+            if stale >= cfg.patience:
+                break
+    return {"best_val_loss": best["loss"], "best_epoch": best["epoch"], "val_recon": best["recon"],
+            "val_kl": best["kl"], "val_recon_mse_m2": best["recon"] / (h * w) * max_range_m ** 2,
+            "epochs": epoch + 1, "wall_s": time.perf_counter() - t0, "train_frames": len(train_idx),
+            "val_frames": len(val_idx), "train_episodes": len(train_ep), "val_episodes": len(val_ep),
+            "path": str(path)}
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# LSTM memory
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _encode_all(vae: VAE, depth: torch.Tensor, max_range_m: float, flip: bool, device: torch.device) -> torch.Tensor:
+    """VAE means of every frame (optionally mirrored). Shape: (N, n_z), on ``device``."""
+    out = []
+    with torch.inference_mode():
+        for i in range(0, depth.shape[0], EVAL_BATCH):
+            x = normalize_depth(depth[i:i + EVAL_BATCH].to(device), max_range_m)
+            out.append(vae.encode_mu((x.flip(-1) if flip else x)[:, None]))
+    return torch.cat(out).clone()  # clone: a normal tensor, usable outside inference mode
+
+
+def _memory_batch(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tensor, tgt: torch.Tensor,
+                  win: dict[str, torch.Tensor], b: torch.Tensor, flip: torch.Tensor | None, max_range_m: float,
+                  device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    now_idx, past_idx = win["now"][b], win["past"][b]
+    mu_seq = mu[now_idx] if flip is None else torch.where(flip.to(device)[:, None, None], mu_flip[now_idx], mu[now_idx])
+    _, z_past, z_now, _ = model(mu_seq)
+    t_now = _frames(tgt, now_idx, max_range_m, flip, device)
+    t_past = _frames(tgt, past_idx, max_range_m, flip, device)
+    return memory_loss(vae.decode, z_past, z_now, t_past, t_now, win["pv"][b].to(device),
+                       now_valid_mask=win["nv"][b].to(device))
+
+
+def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, step: np.ndarray,
+                 vae_path: str | Path, max_range_m: float, cfg: MemoryConfig, out_dir: str | Path, *,
+                 device: torch.device | str = "cpu", seed: int = 0, progress: bool = True,
+                 val_fraction: float = 0.1) -> dict[str, Any]:
+    """Fit the LSTM memory on the frozen VAE: writes ``out_dir/memory.pt``.
+
+    Every frame is encoded once to its VAE mean (and once mirrored, for the flip augmentation, applied to a
+    whole window at a time); windows come from :func:`cut_windows`; the loss is :func:`memory_loss` with the
+    frozen decoder. Arguments as :func:`train_vae`, plus ``step`` (N,) (step of each frame within its episode)
+    and ``vae_path`` (the ``vae.pt`` to build on; its resolution and range must match the data). Pass the
+    VAE's ``val_fraction`` and ``seed`` to hold out the same episodes as the VAE did.
+
+    Returns:
+        Metrics: ``best_val_loss``, ``best_epoch``, ``val_past``, ``val_now`` (summed squared error per frame,
+        normalised units), ``epochs``, ``wall_s``, window counts, ``path``.
+    """
+    _check_frames(raw_m, target_m, episode, step)
+    t0 = time.perf_counter()
+    device, out_dir = torch.device(device), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    vae, vmeta = load_vae(vae_path, device)
+    _, h, w = raw_m.shape
+    if (vmeta["height_px"], vmeta["width_px"]) != (h, w) or float(vmeta["max_range_m"]) != float(max_range_m):
+        raise ValueError(f"{vae_path} was trained on {vmeta['width_px']}x{vmeta['height_px']} at "
+                         f"{vmeta['max_range_m']} m; the data is {w}x{h} at {max_range_m} m")
+    vae.requires_grad_(False)
+    raw = torch.from_numpy(np.ascontiguousarray(raw_m, dtype=np.float32))
+    tgt = torch.from_numpy(np.ascontiguousarray(target_m, dtype=np.float32))
+    mu, mu_flip = (_encode_all(vae, raw, max_range_m, f, device) for f in (False, True))
+    windows = cut_windows(episode, step, cfg.sequence_length, cfg.horizon_steps)
+    win = {"now": torch.from_numpy(windows.now_idx), "past": torch.from_numpy(windows.past_idx),
+           "pv": torch.from_numpy(windows.past_valid), "nv": torch.from_numpy(windows.now_valid)}
+    train_ep, val_ep = split_by_episode(episode, val_fraction, seed)
+    train_w, val_w = _idx(windows.episode, train_ep), _idx(windows.episode, val_ep)
+    path = out_dir / "memory.pt"
+    meta = {"latent_dim": vae.latent_dim, "hidden_dim": cfg.hidden_dim, "horizon_steps": cfg.horizon_steps,
+            "sequence_length": cfg.sequence_length, "height_px": h, "width_px": w, "max_range_m": float(max_range_m),
+            "vae_sha256": sha256_file(vae_path), "vae_meta": vmeta}
+    best: dict[str, Any] = {"loss": float("inf"), "epoch": -1, "past": float("nan"), "now": float("nan")}
+    with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, _progress(progress) as bar:
+        model = Memory(vae.latent_dim, cfg.hidden_dim).to(device)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, cfg.patience // 3))
+        task = bar.add_task("LSTM", total=cfg.max_epochs, info="")
+        stale, epoch = 0, 0
+        for epoch in range(cfg.max_epochs):
+            model.train()
+            perm = train_w[torch.randperm(len(train_w), generator=gen)]
+            sums = np.zeros(3)
+            for i in range(0, len(perm), cfg.batch_size):
+                b = perm[i:i + cfg.batch_size]
+                flip = torch.rand(len(b), generator=gen) < 0.5
+                total, past, now = _memory_batch(model, vae, mu, mu_flip, tgt, win, b, flip, max_range_m, device)
+                opt.zero_grad(set_to_none=True)
+                total.backward()
+                opt.step()
+                sums += len(b) * np.array([total.item(), past.item(), now.item()])
+            train = dict(zip(("loss", "past", "now"), (float(v) for v in sums / len(perm))))
+            model.eval()
+            vsums = np.zeros(3)
+            with torch.inference_mode():
+                for i in range(0, len(val_w), cfg.batch_size):
+                    b = val_w[i:i + cfg.batch_size]
+                    out = _memory_batch(model, vae, mu, mu_flip, tgt, win, b, None, max_range_m, device)
+                    vsums += len(b) * np.array([float(v) for v in out])
+            val = dict(zip(("loss", "past", "now"), (float(v) for v in vsums / len(val_w))))
+            for k in ("loss", "past", "now"):
+                writer.add_scalar(f"memory/train_{k}", train[k], epoch)
+                writer.add_scalar(f"memory/val_{k}", val[k], epoch)
+            writer.add_scalar("memory/lr", opt.param_groups[0]["lr"], epoch)
+            sched.step(val["loss"])
+            if val["loss"] < best["loss"]:
+                best = {**val, "epoch": epoch}
+                stale = 0
+                _atomic_save({"format": MEMORY_FORMAT, "state_dict": model.state_dict(), "meta": meta,
+                              "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, path)
+            else:
+                stale += 1
+            bar.update(task, advance=1, info=f"train {train['loss']:.1f}  val {val['loss']:.1f}")
+            if stale >= cfg.patience:
+                break
+    return {"best_val_loss": best["loss"], "best_epoch": best["epoch"], "val_past": best["past"],
+            "val_now": best["now"], "epochs": epoch + 1, "wall_s": time.perf_counter() - t0,
+            "train_windows": len(train_w), "val_windows": len(val_w), "path": str(path)}

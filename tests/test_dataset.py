@@ -1,0 +1,97 @@
+"""Depth-sequence datasets: shards round-trip, atomic writes survive a kill, collection records whole episodes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+
+from cmrl_ti.represent import dataset as ds_mod
+from cmrl_ti.represent.dataset import DatasetWriter, collect, load_dataset, read_manifest
+
+
+def episode(t, h=8, w=8, seed=0):
+    rng = np.random.default_rng(seed)
+    raw = rng.uniform(0.3, 10.0, (t, h, w)).astype(np.float32)
+    raw[:, 0, 0] = 0.0  # an invalid pixel stays invalid
+    return raw, raw - 0.15, rng.normal(size=(t, 14)).astype(np.float32), rng.uniform(-1, 1, (t, 4)).astype(np.float32)
+
+
+def test_shards_round_trip_in_millimetres(tmp_path):
+    w = DatasetWriter(tmp_path / "d", manifest_extra={"camera": {}}, frames_per_shard=10)
+    eps = [episode(t, seed=t) for t in (7, 5, 12)]
+    for k, e in enumerate(eps):
+        w.add_episode(*e, scene_seed=100 + k)
+    manifest = w.close()
+    assert manifest["frames"] == 24 and manifest["episodes"] == 3 and len(manifest["shards"]) == 2
+    ds = load_dataset(tmp_path / "d")
+    assert ds.frames == 24 and ds.episodes == 3
+    raw = np.concatenate([e[0] for e in eps])
+    assert np.abs(ds.raw_m - raw).max() <= 0.0005 + 1e-6
+    assert (ds.raw_m[:, 0, 0] == 0).all()
+    assert ds.step.tolist() == list(range(7)) + list(range(5)) + list(range(12))
+    assert ds.episode.tolist() == [0] * 7 + [1] * 5 + [2] * 12
+    assert np.flatnonzero(ds.done).tolist() == [6, 11, 23]
+    assert ds.scene_seed.tolist() == [100] * 7 + [101] * 5 + [102] * 12
+    with pytest.raises(FileExistsError):
+        DatasetWriter(tmp_path / "d", manifest_extra={})
+
+
+def test_killed_shard_write_leaves_the_dataset_loadable(tmp_path, monkeypatch):
+    w = DatasetWriter(tmp_path / "d", manifest_extra={}, frames_per_shard=5)
+    w.add_episode(*episode(6), scene_seed=1)          # first shard written
+    real = np.savez_compressed
+
+    def dies_halfway(f, **arrays):
+        f.write(b"PK\x03\x04 partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ds_mod.np, "savez_compressed", dies_halfway)
+    with pytest.raises(KeyboardInterrupt):
+        w.add_episode(*episode(6, seed=2), scene_seed=2)
+    monkeypatch.setattr(ds_mod.np, "savez_compressed", real)
+    assert [p.name for p in (tmp_path / "d").iterdir() if p.name.startswith(".")] == []  # no temp left behind
+    ds = load_dataset(tmp_path / "d")
+    assert ds.frames == 6 and ds.episodes == 1
+    # A listed shard that was truncated afterwards is refused, not half-read.
+    shard = tmp_path / "d" / read_manifest(tmp_path / "d")["shards"][0]["file"]
+    shard.write_bytes(shard.read_bytes()[:100])
+    with pytest.raises(ValueError, match="sha256"):
+        load_dataset(tmp_path / "d")
+
+
+def test_manifest_errors_are_clear(tmp_path):
+    with pytest.raises(FileNotFoundError, match="cmrl dataset collect"):
+        load_dataset(tmp_path)
+    (tmp_path / "manifest.json").write_text(json.dumps({"format": "other"}))
+    with pytest.raises(ValueError, match="format"):
+        load_dataset(tmp_path)
+
+
+def test_collect_records_whole_episodes(rt, tmp_path):
+    from cmrl_ti.baselines.reactive import ReactiveController
+    from cmrl_ti.config import Config, EpisodeConfig
+    from cmrl_ti.sim.scene import generate_pool
+    from cmrl_ti.sim.scene_batch import pack_scenes
+    from cmrl_ti.sim.world import World
+
+    cfg = Config(episode=EpisodeConfig(max_episode_s=4.0), num_envs=4)
+    world = World(cfg, pack_scenes(generate_pool(cfg, 2, 0)))
+    writer = DatasetWriter(tmp_path / "d", manifest_extra={"camera": {"max_range_m": 10.0}}, frames_per_shard=50)
+    manifest = collect(world, ReactiveController(cfg), lambda d: (d - 0.15).clamp_min(0), episodes=6, writer=writer)
+    ds = load_dataset(tmp_path / "d")
+    assert manifest["episodes"] == ds.episodes == 6
+    assert ds.raw_m.shape[1:] == (64, 64) and ds.state.shape[1] == 14 and ds.action.shape[1] == 4
+    for e in np.unique(ds.episode):
+        steps = ds.step[ds.episode == e]
+        assert steps.tolist() == list(range(len(steps)))       # contiguous, in time order
+        assert ds.done[ds.episode == e].tolist() == [False] * (len(steps) - 1) + [True]
+        assert len(steps) <= 40
+    # Frame 0 of an episode is the start view: the drone is at rest.
+    first = ds.step == 0
+    assert np.allclose(ds.state[first][:, 5:8], 0.0)
+    assert np.allclose(ds.ca_m, np.clip(ds.raw_m - 0.15, 0, None), atol=1.5e-3)
+    assert set(ds.scene_seed.tolist()) <= {s.seed for s in world.scenes.scenes}
+

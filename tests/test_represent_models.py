@@ -1,0 +1,351 @@
+"""VAE, LSTM memory, their training loops and the frozen encoder (paper Sections 3.2-3.3)."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cmrl_ti.config import CAMERA_PROFILES, MemoryConfig, VAEConfig
+from cmrl_ti.represent.encoder import FrozenEncoder
+from cmrl_ti.represent.memory import Memory, memory_loss
+from cmrl_ti.represent.training import cut_windows, load_vae, split_by_episode, train_memory, train_vae
+from cmrl_ti.represent.vae import VAE, conv_plan, normalize_depth, vae_loss
+
+CPU = CAMERA_PROFILES["cpu"]
+PAPER = CAMERA_PROFILES["paper"]
+
+
+def rectangles(n: int, size: int, seed: int = 0, max_range_m: float = 10.0) -> np.ndarray:
+    """``n`` depth images (metres): far background with one nearer rectangle each. Shape: (n, size, size)."""
+    rng = np.random.default_rng(seed)
+    img = np.full((n, size, size), max_range_m, np.float32)
+    for i in range(n):
+        x0, y0 = rng.integers(0, size // 2, 2)
+        w, h = rng.integers(size // 6, size // 2, 2)
+        img[i, y0:y0 + h, x0:x0 + w] = rng.uniform(1.0, 4.0)
+    return img
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# VAE
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+class TestVAE:
+    def test_release_shapes_at_256(self):
+        vae = VAE(256, 256)
+        assert vae.layout == "release"
+        assert [s.size_out[0] for s in vae.plan] == [127, 62, 30, 14, 6, 2]
+        assert all(s.kernel == (4, 4) and s.stride == (2, 2) and s.padding == (0, 0) for s in vae.plan)
+        assert vae.channels == (1, 8, 16, 32, 64, 128, 256)
+        assert vae.flat_dim == 1024
+        assert vae.fc_mu.in_features == 1024 and vae.fc_mu.out_features == 64
+        assert vae.fc_dec.in_features == 64 and vae.fc_dec.out_features == 1024
+        x = torch.rand(2, 1, 256, 256)
+        # Walk the encoder's convolutions and check every intermediate size.
+        sizes, h = [], x
+        for layer in vae.encoder:
+            h = layer(h)
+            if isinstance(layer, torch.nn.Conv2d):
+                sizes.append(h.shape[-1])
+        assert sizes == [127, 62, 30, 14, 6, 2] and h.shape == (2, 1024)
+        with torch.no_grad():
+            x_hat, mu, logvar = vae.eval()(x)
+        assert x_hat.shape == x.shape and mu.shape == logvar.shape == (2, 64)
+        assert 0.0 <= float(x_hat.min()) and float(x_hat.max()) <= 1.0  # sigmoid out
+
+    def test_cpu_profile_shapes_at_64(self):
+        vae = VAE(64, 64)
+        assert vae.layout == "compact"
+        assert vae.intermediate_sizes() == [(32, 32), (16, 16), (8, 8), (4, 4), (2, 2), (2, 2)]
+        assert vae.flat_dim == vae.channels[-1] * 4
+        x = torch.rand(3, 1, 64, 64)
+        x_hat, mu, logvar = vae(x)
+        assert x_hat.shape == x.shape and mu.shape == (3, 64)
+
+    @pytest.mark.parametrize("hw", [(32, 32), (48, 64), (33, 45), (240, 320)])
+    def test_decoder_inverts_any_size(self, hw):
+        vae = VAE(*hw, latent_dim=8)
+        assert vae.decode(torch.zeros(2, 8)).shape == (2, 1, *hw)
+
+    def test_too_small_refused(self):
+        with pytest.raises(ValueError, match="at least 32"):
+            conv_plan(16, 64)
+
+    def test_eval_forward_is_the_mean(self):
+        vae = VAE(32, 32, latent_dim=8).eval()
+        x = torch.rand(2, 1, 32, 32)
+        assert torch.equal(vae(x)[0], vae.decode(vae.encode_mu(x)))
+
+    def test_loss_by_hand(self):
+        # Two 1x2 "images": squared errors (0.25 + 0) and (0 + 1) -> summed per image 0.25, 1 -> mean 0.625.
+        x_hat = torch.tensor([[[[0.5, 0.0]]], [[[1.0, 1.0]]]])
+        target = torch.tensor([[[[0.0, 0.0]]], [[[1.0, 0.0]]]])
+        mu = torch.tensor([[1.0, 0.0], [0.0, 0.0]])
+        logvar = torch.zeros(2, 2)
+        # KL per image: -0.5 * sum(1 + 0 - mu^2 - 1) = 0.5 * sum(mu^2) -> 0.5, 0 -> mean 0.25.
+        total, recon, kl = vae_loss(x_hat, target, mu, logvar, lambda_kl=2.0)
+        assert recon.item() == pytest.approx(0.625) and kl.item() == pytest.approx(0.25)
+        assert total.item() == pytest.approx(0.625 + 2 * 0.25)
+
+    def test_normalize_depth(self):
+        d = torch.tensor([0.0, 5.0, 12.0, float("nan"), float("inf"), -1.0])
+        assert normalize_depth(d, 10.0).tolist() == [0.0, 0.5, 1.0, 0.0, 0.0, 0.0]
+
+    def test_a_few_steps_lower_the_loss(self):
+        torch.manual_seed(0)
+        x = normalize_depth(torch.from_numpy(rectangles(64, 32)), 10.0)[:, None]
+        vae = VAE(32, 32, latent_dim=16)
+        opt = torch.optim.Adam(vae.parameters(), lr=1e-2)
+        losses = []
+        for _ in range(15):
+            x_hat, mu, logvar = vae(x)
+            total, _, _ = vae_loss(x_hat, x, mu, logvar, 1.0)
+            opt.zero_grad()
+            total.backward()
+            opt.step()
+            losses.append(total.item())
+        assert np.mean(losses[-3:]) < 0.5 * np.mean(losses[:3])
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Memory
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+class TestMemory:
+    def test_shapes(self):
+        mem = Memory(64, 256)
+        h, zp, zn, (hn, cn) = mem(torch.rand(3, 7, 64))
+        assert h.shape == (3, 7, 256) and zp.shape == zn.shape == (3, 7, 64)
+        assert hn.shape == cn.shape == (1, 3, 256)
+
+    def test_step_equals_sequence(self):
+        mem = Memory(8, 16).eval()
+        seq = torch.rand(2, 5, 8)
+        h_seq = mem(seq)[0]
+        state = None
+        for k in range(5):
+            h, state = mem.step(seq[:, k], state)
+        torch.testing.assert_close(h, h_seq[:, -1])
+
+    @pytest.mark.parametrize("hw", [(64, 64), (256, 256)])
+    def test_loss_through_frozen_decoder(self, hw):
+        vae = VAE(*hw, latent_dim=64).requires_grad_(False)
+        mem = Memory(64, 32)
+        _, zp, zn, _ = mem(torch.rand(2, 3, 64))
+        target = torch.rand(2, 3, *hw)
+        mask = torch.tensor([[False, True, True], [True, True, True]])
+        total, past, now = memory_loss(vae.decode, zp, zn, target, target, mask)
+        total.backward()
+        assert mem.head.weight.grad is not None and mem.head.weight.grad.abs().sum() > 0
+        assert all(p.grad is None for p in vae.parameters())
+        assert total.item() == pytest.approx(past.item() + now.item())
+
+    def test_loss_masks_the_past(self):
+        # A decoder that returns the latent as a 1x2 image: errors are easy to write down.
+        decoder = (lambda z: z.reshape(-1, 1, 1, 2))
+        z = torch.zeros(1, 2, 2)
+        target_past = torch.tensor([[[[100.0, 0.0]], [[1.0, 1.0]]]])  # step 0's past is invalid (huge error)
+        target_now = torch.tensor([[[[1.0, 0.0]], [[0.0, 0.0]]]])
+        _, past, now = memory_loss(decoder, z, z, target_past, target_now, torch.tensor([[False, True]]))
+        assert past.item() == pytest.approx(2.0)  # only step 1: 1 + 1, averaged over one valid step
+        assert now.item() == pytest.approx(0.5)   # (1 + 0) / 2 steps
+
+    def test_unfrozen_decoder_refused(self):
+        vae = VAE(32, 32, latent_dim=4)
+        z = torch.zeros(1, 1, 4)
+        t = torch.zeros(1, 1, 32, 32)
+        with pytest.raises(ValueError, match="frozen"):
+            memory_loss(vae.decode, z, z, t, t, torch.ones(1, 1, dtype=torch.bool))
+
+
+class TestWindows:
+    def test_past_mask_and_gather(self):
+        T, L = 10, 20
+        episode = np.repeat([3, 7], 60)
+        step = np.tile(np.arange(60), 2)
+        perm = np.random.default_rng(0).permutation(episode.size)  # frames arrive in any order
+        episode, step = episode[perm], step[perm]
+        w = cut_windows(episode, step, L, T)
+        assert w.now_idx.shape == (6, L) and w.now_valid.all()
+        first = np.flatnonzero((w.episode == 3) & (w.start_step == 0))[0]
+        assert w.past_valid[first].tolist() == [False] * T + [True] * (L - T)
+        later = np.flatnonzero((w.episode == 7) & (w.start_step == 20))[0]
+        assert w.past_valid[later].all()
+        assert (episode[w.now_idx[later]] == 7).all() and (episode[w.past_idx[later]] == 7).all()
+        assert step[w.now_idx[later]].tolist() == list(range(20, 40))
+        assert step[w.past_idx[later]].tolist() == [20 + k - T for k in range(L)]  # steps 10..29, before the window
+
+    def test_short_episode_is_padded_and_tail_covered(self):
+        episode = np.r_[np.zeros(5, int), np.ones(45, int)]
+        step = np.r_[np.arange(5), np.arange(45)]
+        w = cut_windows(episode, step, 20, 3)
+        short = np.flatnonzero(w.episode == 0)[0]
+        assert w.now_valid[short].sum() == 5 and w.past_valid[short].sum() == 2
+        assert sorted(w.start_step[w.episode == 1].tolist()) == [0, 20, 25]  # last window ends at step 44
+
+    def test_gaps_refused(self):
+        with pytest.raises(ValueError, match="consecutive"):
+            cut_windows(np.zeros(3, int), np.array([0, 1, 3]), 2, 1)
+
+    def test_split_by_episode(self):
+        episode = np.repeat(np.arange(10), 4)
+        train, val = split_by_episode(episode, 0.2, seed=1)
+        assert len(val) == 2 and not set(train) & set(val) and len(train) + len(val) == 10
+        with pytest.raises(ValueError, match="at least 2 episodes"):
+            split_by_episode(np.zeros(4, int), 0.2, 0)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Frozen encoder
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def small_encoder(variant="cmrl", max_range_m=10.0, seed=0):
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        vae = VAE(64, 64, 64)
+        mem = Memory(64, 256) if variant in ("merl", "cmrl") else None
+    return FrozenEncoder(vae, mem, variant=variant, max_range_m=max_range_m, horizon_steps=10 if mem else None)
+
+
+class TestFrozenEncoder:
+    def test_features_and_reset(self):
+        enc = small_encoder()
+        assert enc.feature_dim == 256
+        depth = torch.from_numpy(rectangles(8, 64))
+        for k in range(3):
+            f = enc(depth[2 * k:2 * k + 2], torch.zeros(2, dtype=torch.bool))
+        assert f.shape == (2, 256) and not f.requires_grad and not f.is_inference()
+        twin = copy.deepcopy(enc)
+        h = enc(depth[6:8], torch.tensor([True, False]))
+        no_reset = twin(depth[6:8], torch.zeros(2, dtype=torch.bool))
+        fresh = small_encoder()(depth[6:8], torch.ones(2, dtype=torch.bool))
+        torch.testing.assert_close(h[0], fresh[0], rtol=0, atol=0)  # reset env = a fresh encoder's features
+        torch.testing.assert_close(h[1], no_reset[1], rtol=0, atol=0)  # the other env is untouched
+        assert not torch.allclose(h[1], fresh[1])  # ... and it does remember
+
+    def test_memoryless_variant_is_mu(self):
+        enc = small_encoder("carl")
+        depth = torch.from_numpy(rectangles(2, 64))
+        f = enc(depth, torch.zeros(2, dtype=torch.bool))
+        assert f.shape == (2, 64) and enc.feature_dim == 64
+        torch.testing.assert_close(f, enc.vae.encode_mu(normalize_depth(depth, 10.0)[:, None]))
+
+    def test_select_and_batch_change(self):
+        enc = small_encoder()
+        depth = torch.from_numpy(rectangles(3, 64))
+        enc(depth, torch.zeros(3, dtype=torch.bool))
+        h_before = enc._state[0][:, [2, 0]].clone()
+        enc.select(torch.tensor([2, 0]))
+        torch.testing.assert_close(enc._state[0], h_before)
+        with pytest.raises(ValueError, match="select"):
+            enc(depth, torch.zeros(3, dtype=torch.bool))
+        enc.reset_all()
+        assert enc(depth, torch.zeros(3, dtype=torch.bool)).shape == (3, 256)
+
+    def test_bad_input_refused(self):
+        enc = small_encoder()
+        with pytest.raises(ValueError, match="shape"):
+            enc(torch.zeros(2, 32, 32), torch.zeros(2, dtype=torch.bool))
+        with pytest.raises(ValueError, match="bool"):
+            enc(torch.zeros(2, 64, 64), torch.zeros(2))
+
+    def test_random_is_seeded(self):
+        a = FrozenEncoder.random(64, 64, 10.0, seed=3)
+        b = FrozenEncoder.random(64, 64, 10.0, seed=3)
+        c = FrozenEncoder.random(64, 64, 10.0, seed=4)
+        depth = torch.from_numpy(rectangles(2, 64))
+        r = torch.ones(2, dtype=torch.bool)
+        fa, fb, fc = a(depth, r), b(depth, r), c(depth, r)
+        assert torch.equal(fa, fb) and not torch.equal(fa, fc)
+        assert a.variant == "random" and a.target is None and a.feature_dim == 256
+
+    def test_save_load_round_trip(self, tmp_path):
+        enc = small_encoder()
+        enc.save(tmp_path / "enc")
+        cfg = json.loads((tmp_path / "enc" / "encoder.json").read_text())
+        assert cfg["variant"] == "cmrl" and cfg["target"] == "ca" and cfg["hidden_dim"] == 256
+        assert cfg["height_px"] == 64 and cfg["horizon_steps"] == 10 and len(cfg["content_sha256"]) == 64
+        back = FrozenEncoder.load(tmp_path / "enc", camera=CPU, variant="cmrl")
+        depth = torch.from_numpy(rectangles(4, 64))
+        r = torch.tensor([True, True, False, True])
+        for _ in range(2):
+            torch.testing.assert_close(enc(depth, r), back(depth, r), rtol=0, atol=0)
+
+    def test_mismatch_refused(self, tmp_path):
+        small_encoder().save(tmp_path / "enc")
+        with pytest.raises(ValueError, match=r"trained at 64x64, the camera is 256x256 \(profile 'paper'\)"):
+            FrozenEncoder.load(tmp_path / "enc", camera=PAPER)
+        with pytest.raises(ValueError, match="max range of 10.0 m, the camera's is 12.0 m"):
+            FrozenEncoder.load(tmp_path / "enc", camera=dataclasses.replace(CPU, max_range_m=12.0))
+        with pytest.raises(ValueError, match="variant 'cmrl', expected 'merl'"):
+            FrozenEncoder.load(tmp_path / "enc", camera=CPU, variant="merl")
+
+    def test_tampering_detected(self, tmp_path):
+        folder = small_encoder().save(tmp_path / "enc")
+        weights = torch.load(folder / "encoder.pt", weights_only=True)
+        weights["memory"]["head.bias"][0] += 1e-3
+        torch.save(weights, folder / "encoder.pt")
+        with pytest.raises(ValueError, match="content hash"):
+            FrozenEncoder.load(folder, camera=CPU)
+        (folder / "encoder.pt").write_bytes(b"garbage")
+        with pytest.raises(ValueError, match="corrupted"):
+            FrozenEncoder.load(folder, camera=CPU)
+
+    def test_edited_config_detected(self, tmp_path):
+        folder = small_encoder().save(tmp_path / "enc")
+        cfg = json.loads((folder / "encoder.json").read_text())
+        cfg["horizon_steps"] = 5
+        (folder / "encoder.json").write_text(json.dumps(cfg))
+        with pytest.raises(ValueError, match="content hash"):
+            FrozenEncoder.load(folder, camera=CPU)
+
+    def test_variant_needs_matching_memory(self):
+        with pytest.raises(ValueError, match="needs LSTM memory"):
+            FrozenEncoder(VAE(32, 32, 8), None, variant="cmrl", max_range_m=10.0)
+        with pytest.raises(ValueError, match="takes no LSTM"):
+            FrozenEncoder(VAE(32, 32, 8), Memory(8, 4), variant="vanilla", max_range_m=10.0)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Training loops end to end
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def tiny_dataset(episodes=4, steps=16, size=32):
+    raw = rectangles(episodes * steps, size, seed=1)
+    ca = np.clip(raw - 0.15, 0.0, None)
+    return raw, ca, np.repeat(np.arange(episodes), steps), np.tile(np.arange(steps), episodes)
+
+
+def test_train_vae_and_memory_end_to_end(tmp_path):
+    raw, ca, episode, step = tiny_dataset()
+    cfg = VAEConfig(latent_dim=8, batch_size=16, max_epochs=3, patience=2, val_fraction=0.25)
+    m = train_vae(raw, ca, episode, 10.0, cfg, tmp_path / "vae", progress=False, meta_extra={"target": "ca"})
+    assert (tmp_path / "vae" / "vae.pt").is_file() and any((tmp_path / "vae" / "tb").iterdir())
+    assert m["val_episodes"] == 1 and m["train_frames"] == 48 and 1 <= m["epochs"] <= 3
+    assert np.isfinite(m["best_val_loss"]) and m["val_recon_mse_m2"] > 0
+    vae, meta = load_vae(tmp_path / "vae" / "vae.pt")
+    assert (meta["height_px"], meta["width_px"], meta["latent_dim"], meta["target"]) == (32, 32, 8, "ca")
+    again = train_vae(raw, ca, episode, 10.0, cfg, tmp_path / "vae2", progress=False, log_images_every=0)
+    assert again["best_val_loss"] == m["best_val_loss"]  # seeded CPU runs repeat exactly
+
+    mcfg = MemoryConfig(hidden_dim=16, horizon_steps=3, sequence_length=8, batch_size=4, max_epochs=2, patience=1)
+    mm = train_memory(raw, ca, episode, step, tmp_path / "vae" / "vae.pt", 10.0, mcfg, tmp_path / "mem",
+                      progress=False, val_fraction=0.25)
+    assert (tmp_path / "mem" / "memory.pt").is_file() and np.isfinite(mm["best_val_loss"])
+    assert mm["train_windows"] == 6 and mm["val_windows"] == 2
+    enc = FrozenEncoder.from_checkpoints(tmp_path / "vae" / "vae.pt", tmp_path / "mem" / "memory.pt", variant="cmrl")
+    assert enc.feature_dim == 16 and enc.horizon_steps == 3
+    assert enc(torch.from_numpy(raw[:3]), torch.ones(3, dtype=torch.bool)).shape == (3, 16)
+    with pytest.raises(ValueError, match="'raw' targets"):
+        FrozenEncoder.from_checkpoints(tmp_path / "vae" / "vae.pt", tmp_path / "mem" / "memory.pt", variant="merl")
+    with pytest.raises(ValueError, match="trained on 32x32 at 10.0 m"):
+        train_memory(raw, ca, episode, step, tmp_path / "vae" / "vae.pt", 12.0, mcfg, tmp_path / "m2", progress=False)
