@@ -14,6 +14,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks (JSON on stdout)")
     bsub = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
     cmd_bench_ca.register_bench(bsub)
+    e = bsub.add_parser("encoder", parents=[config_options()], help="frozen encoder env-steps/s (VAE mu + LSTM)",
+                        description="Env-steps/s of the frozen encoder at the camera's resolution: VAE mean alone "
+                                    "and VAE mean + one LSTM step, 512 environments by default.")
+    e.add_argument("--envs", type=int, default=512, help="parallel environments (default 512)")
+    e.add_argument("--steps", type=int, default=50, help="timed steps (default 50)")
+    e.set_defaults(func=run_encoder)
     s = bsub.add_parser("sim", parents=[config_options()], help="simulator env-steps/s and render frames/s",
                         description="Times the full environment step (render + dynamics + collision + reward + "
                                     "observation, with auto-reset) and the renderer alone, and the same step with "
@@ -45,7 +51,7 @@ def run_sim(args: argparse.Namespace) -> int:
 
     cfg = build_config(args, **{"scene.preset": args.preset, "num_envs": args.envs,
                                 "scene.pool_size": args.pool})
-    rt = runtime.init(args.device)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
     from cmrl_ti.task.vec_env import CmrlVecEnv
 
     t0 = time.perf_counter()
@@ -98,3 +104,16 @@ def run_sim(args: argparse.Namespace) -> int:
     })
     return 0
 
+
+def run_encoder(args: argparse.Namespace) -> int:
+    from cmrl_ti import runtime
+
+    cfg = build_config(args)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
+    from cmrl_ti.represent.encoder import bench_encoder
+
+    result = bench_encoder(args.envs, cfg.camera.height_px, cfg.camera.width_px, args.steps,
+                           max_range_m=cfg.camera.max_range_m, device=rt.torch_device)
+    print_json({"benchmark": "encoder", "device": rt.device, "threads": rt.cpu_threads, "profile": cfg.camera.profile,
+                **result})
+    return 0

@@ -33,7 +33,7 @@ def run_ca(args: argparse.Namespace) -> int:
         if getattr(args, name) < 1:
             raise CommandError(f"--{name} must be >= 1, got {getattr(args, name)}")
     cfg = build_config(args, **{"scene.preset": args.preset})
-    rt = runtime.init(args.device)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
     from cmrl_ti.represent.collision_aware import STAGES, CollisionAwareProcessor
     from cmrl_ti.sim.world import World
 

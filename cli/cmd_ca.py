@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     cam = cfg.camera
     depth = _load(Path(args.input), cam)
-    rt = runtime.init(args.device)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
     from cmrl_ti.represent.collision_aware import CollisionAwareProcessor
 
     processor = CollisionAwareProcessor(cam, cfg.represent.ca, rt.torch_device)

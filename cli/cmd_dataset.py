@@ -46,7 +46,7 @@ def run_collect(args: argparse.Namespace) -> int:
     cfg = build_config(args, **{"scene.preset": args.preset, "num_envs": args.envs, "seed": args.seed,
                                 "scene.pool_size": args.pool})
     policy = load_policy(args.policy, cfg)  # validate before any work
-    rt = runtime.init(args.device)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
     from cmrl_ti.represent.collision_aware import CollisionAwareProcessor
     from cmrl_ti.sim.world import World
 

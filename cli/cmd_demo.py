@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
 
     console = Console()
     cfg = build_config(args, **{"scene.preset": args.preset, "num_envs": args.flights, "seed": args.seed})
-    rt = runtime.init(args.device)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
     from cmrl_ti.baselines.reactive import ReactiveController
     from cmrl_ti.evaluate.flights import fly
     from cmrl_ti.sim.world import World

@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Fly every policy through identical scenes, starts and goals: each preset, each of its "
                     "density radii, each repetition (a fresh layout), each flight. Writes results.json, "
                     "flights.csv, table.md, density.png and trajectories.png to --out.")
-    p.add_argument("--policy", nargs="+", required=True, metavar="POLICY",
+    p.add_argument("--policy", nargs="+", metavar="POLICY",
                    help="policy folders (policies/cmrl ...) or built-in names (baseline/reactive)")
     p.add_argument("--envs", default="all", help="all (the six test presets), nominal, or a comma list")
     p.add_argument("--protocol", default="quick", choices=("quick", "full", "training"),
@@ -27,8 +27,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="flights per layout (default: the protocol's; with --scene: 1, its own start and goal)")
     p.add_argument("--repetitions", type=int, default=None, help="override the protocol's repetitions")
     p.add_argument("--batch-envs", type=int, default=4096, help="flights flown in parallel (default 4096)")
-    p.add_argument("--out", required=True, help="output folder, e.g. results/NAME")
+    p.add_argument("--out", help="output folder, e.g. results/NAME")
     p.set_defaults(func=run)
+    esub = p.add_subparsers(dest="eval_command", required=False, metavar="[repr]")
+    r = esub.add_parser("repr", parents=[config_options()], help="representation quality of trained VAEs",
+                        description="Held-out reconstruction MSE and the thin-obstacle score (fraction of thin-pole "
+                                    "pixels, rendered with ground-truth masks in ultra-small and small garages, "
+                                    "whose reconstruction lies within d_uav of the CA target) for each VAE.")
+    r.add_argument("--vae", nargs="+", required=True, help="folders with vae.pt (cmrl train vae --out)")
+    r.add_argument("--data", help="dataset folder for the held-out MSE")
+    r.add_argument("--frames", type=int, default=256, help="thin-obstacle frames per preset (default 256)")
+    r.add_argument("--seed", type=int, default=0, help="seed of the thin-obstacle frames")
+    r.add_argument("--out", help="also write the report as JSON here")
+    r.set_defaults(func=run_repr)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
     from cmrl_ti.policy import camera_signature, read_manifest
     from cmrl_ti.sim.scene import Scene
 
+    if not args.policy or not args.out:
+        raise CommandError("cmrl eval needs --policy and --out (or the subcommand: cmrl eval repr ...)")
     for name, value in (("--flights", args.flights), ("--repetitions", args.repetitions),
                         ("--batch-envs", args.batch_envs)):
         if value is not None and value < 1:
@@ -50,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
         if "/" in spec and not spec.startswith("baseline/"):
             read_manifest(spec)
     console = Console(stderr=True)
-    rt = runtime.init(args.device)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
     t0 = time.perf_counter()
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                TimeRemainingColumn())
@@ -78,4 +91,28 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(summary))
     print(f"\n{plan.size} flights x {len(args.policy)} policies in {timing['wall_s']:.1f} s -> "
           + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def run_repr(args: argparse.Namespace) -> int:
+    from cmrl_ti import runtime
+    from cmrl_ti.evaluate.representation import evaluate_vae, thin_obstacle_frames
+    from cmrl_ti.represent.dataset import load_dataset
+
+    cfg = build_config(args)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
+    from cmrl_ti.represent.collision_aware import collision_aware
+
+    data = load_dataset(args.data) if args.data else None
+    depth, mask = thin_obstacle_frames(cfg, frames_per_preset=args.frames, seed=args.seed, device=rt.torch_device)
+    ca = collision_aware(depth, cfg.camera, cfg.represent.ca)
+    report = [evaluate_vae(v, cfg, data=data, thin=(depth, mask), ca_target=ca, device=rt.torch_device)
+              for v in args.vae]
+    for r in report:
+        mse = f"{r['heldout_mse_m2']:.4f} m^2" if "heldout_mse_m2" in r else "-"
+        print(f"{r['vae']} (target {r['target']}): held-out MSE {mse}, thin-obstacle score "
+              f"{r['thin_obstacle_score']:.3f} over {r['thin_pixels']} pixels")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
     return 0

@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = build_config(args)
     scene = Scene.load(args.scene)
-    rt = runtime.init(args.device)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
     from cmrl_ti.sim.render import DepthRenderer
 
     x, y, z, roll, pitch, yaw = args.pose

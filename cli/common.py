@@ -23,6 +23,8 @@ def config_options() -> argparse.ArgumentParser:
                        help="override one field, e.g. --set camera.width_px=48 (repeatable)")
     group.add_argument("--profile", choices=("cpu", "paper"), default=None,
                        help="camera profile (default: cpu, or the config file's)")
+    group.add_argument("--threads", type=int, default=None, metavar="N",
+                       help="CPU threads for Taichi and torch (default: all cores; 1 is faster on a busy machine)")
     group.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                        help="Taichi arch and torch device (default: cpu)")
     return parent

@@ -20,6 +20,16 @@ CPU = CAMERA_PROFILES["cpu"]
 PAPER = CAMERA_PROFILES["paper"]
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny tensors: one intra-op thread is as fast, and immune to a busy machine (OpenMP barriers waiting for
+    a descheduled thread made this module 7x slower with two threads on a loaded 2-core box)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def rectangles(n: int, size: int, seed: int = 0, max_range_m: float = 10.0) -> np.ndarray:
     """``n`` depth images (metres): far background with one nearer rectangle each. Shape: (n, size, size)."""
     rng = np.random.default_rng(seed)

@@ -33,8 +33,8 @@ from typing import Any
 import torch
 
 from ..config import CameraConfig
-from .memory import Memory, State
-from .vae import VAE, normalize_depth
+from .memory import Memory, State, load_memory
+from .vae import VAE, atomic_save, load_vae, normalize_depth
 
 ENCODER_FORMAT = "cmrl-encoder/1"
 WEIGHTS_FILE = "encoder.pt"
@@ -116,8 +116,7 @@ class FrozenEncoder:
     def from_checkpoints(cls, vae_path: str | Path, memory_path: str | Path | None = None, *, variant: str,
                          device: torch.device | str = "cpu") -> FrozenEncoder:
         """Assemble an encoder from ``train_vae`` / ``train_memory`` outputs (``vae.pt``, ``memory.pt``)."""
-        from ..policy import sha256_file
-        from .training import load_memory, load_vae
+        from ..policy import sha256_file  # here, not at the top: policy.py will import this module
 
         if variant not in VARIANTS or variant == "random":
             raise ValueError(f"variant must be one of vanilla, carl, merl, cmrl, got {variant!r}")
@@ -197,15 +196,13 @@ class FrozenEncoder:
 
     def save(self, folder: str | Path) -> Path:
         """Write ``encoder.pt`` and ``encoder.json`` into ``folder`` (created); returns the folder."""
-        from .training import _atomic_save
-
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         weights = _state_dicts(self.vae, self.memory)
         weights["vae"] = {k: v.contiguous() for k, v in weights["vae"].items()}  # plain layout on disk
         cfg = self.config()
         cfg["content_sha256"] = content_hash(weights, cfg)
-        _atomic_save(weights, folder / WEIGHTS_FILE)
+        atomic_save(weights, folder / WEIGHTS_FILE)
         (folder / CONFIG_FILE).write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n")
         return folder
 
@@ -254,13 +251,29 @@ class FrozenEncoder:
 
 
 def bench_encoder(num_envs: int = 512, height: int = 64, width: int = 64, steps: int = 50, *,
-                  max_range_m: float = 10.0, warmup: int = 5, device: torch.device | str = "cpu") -> dict[str, Any]:
+                  max_range_m: float = 10.0, warmup: int = 5, threads: int | None = None,
+                  device: torch.device | str = "cpu") -> dict[str, Any]:
     """Env-steps per second of the frozen encoder: VAE mean alone and VAE mean + LSTM step.
 
     Random weights (speed does not depend on them) and random depth; about 1 % of the environments reset per
-    step, as in training. Returns counts, rates (``mu_steps_per_s``, ``mu_lstm_steps_per_s``) and milliseconds
-    per batched step.
+    step, as in training. ``threads`` sets torch's intra-op threads for the run (restored afterwards). Returns
+    counts, rates (``mu_steps_per_s``, ``mu_lstm_steps_per_s``) and milliseconds per batched step.
+
+    On a 2-core CPU shared with other busy processes, two OpenMP threads can be several times slower than one
+    (each parallel region waits for a descheduled thread): compare ``threads=1`` and ``threads=2``.
     """
+    if threads is None:
+        return _bench(num_envs, height, width, steps, max_range_m, warmup, device)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _bench(num_envs, height, width, steps, max_range_m, warmup, device)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _bench(num_envs: int, height: int, width: int, steps: int, max_range_m: float, warmup: int,
+           device: torch.device | str) -> dict[str, Any]:
     gen = torch.Generator().manual_seed(0)
     full = FrozenEncoder.random(height, width, max_range_m, seed=0, device=device)
     mu_only = FrozenEncoder(full.vae, None, variant="carl", max_range_m=max_range_m, device=device)

@@ -9,10 +9,14 @@ carried from step to step and zeroed at episode start (:meth:`Memory.step`).
 
 from __future__ import annotations
 
-from typing import Callable
+from pathlib import Path
+from typing import Any, Callable
 
 import torch
 from torch import nn
+
+MEMORY_FORMAT = "cmrl-memory/1"
+"""``format`` of ``memory.pt`` (written by ``represent/training.py:train_memory``)."""
 
 State = tuple[torch.Tensor, torch.Tensor]
 """LSTM state ``(h, c)``, each Shape: (1, N, hidden_dim) (the ``nn.LSTM`` layout)."""
@@ -115,3 +119,14 @@ def memory_loss(decoder: Callable[[torch.Tensor], torch.Tensor], z_past: torch.T
                        (past_valid_mask & now_mask).reshape(-1).to(x_hat.dtype))
     now = _masked_sse(x_hat[1], target_now.reshape(b * L, h, w), now_mask.reshape(-1).to(x_hat.dtype))
     return past + now, past, now
+
+
+def load_memory(path: str | Path, device: torch.device | str = "cpu") -> tuple[Memory, dict[str, Any]]:
+    """Rebuild the LSTM memory from ``memory.pt``; returns ``(memory in eval mode, meta)``."""
+    ckpt = torch.load(Path(path), map_location=device, weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != MEMORY_FORMAT:
+        raise ValueError(f"{path} is not a memory checkpoint (format {MEMORY_FORMAT!r})")
+    meta = ckpt["meta"]
+    memory = Memory(meta["latent_dim"], meta["hidden_dim"])
+    memory.load_state_dict(ckpt["state_dict"])
+    return memory.to(device).eval(), meta

@@ -4,7 +4,7 @@ Frames arrive as arrays (loading a dataset folder is ``represent/dataset.py``'s 
 (CA or raw) in metres, Shape: (N, H, W), plus each frame's episode id and step within the episode. Both stages
 hold out whole episodes (consecutive frames are nearly identical, so a frame-level split would leak), use Adam
 with the learning rate halved on a validation plateau, stop early, and keep the best checkpoint. With the same
-``seed`` both stages hold out the same episodes, and a CPU run repeats bit for bit.
+``seed`` and held-out fraction both stages hold out the same episodes, and a CPU run repeats bit for bit.
 
 Checkpoints (written atomically: temporary file + ``os.replace``):
 
@@ -18,8 +18,6 @@ TensorBoard logs go to ``out_dir/tb`` (``vae/*`` and ``memory/*`` scalars, ``vae
 
 from __future__ import annotations
 
-import os
-import tempfile
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -33,11 +31,10 @@ from torch.utils.tensorboard import SummaryWriter
 
 from ..config import MemoryConfig, VAEConfig, to_dict
 from ..policy import sha256_file
-from .memory import Memory, memory_loss
-from .vae import VAE, normalize_depth, vae_loss
+from .memory import MEMORY_FORMAT, Memory, load_memory, memory_loss
+from .vae import VAE, VAE_FORMAT, atomic_save, load_vae, normalize_depth, vae_loss
 
-VAE_FORMAT = "cmrl-vae/1"
-MEMORY_FORMAT = "cmrl-memory/1"
+__all__ = ["cut_windows", "load_memory", "load_vae", "split_by_episode", "train_memory", "train_vae", "Windows"]
 GRID_IMAGES = 8
 """Validation frames shown in the TensorBoard image grid."""
 EVAL_BATCH = 256
@@ -140,19 +137,6 @@ def _frames(depth: torch.Tensor, idx: torch.Tensor, max_range_m: float, flip: to
     return x
 
 
-def _atomic_save(obj: Any, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 @contextmanager
 def _seeded(seed: int, device: torch.device) -> Iterator[torch.Generator]:
     """Seed torch inside a forked RNG (the caller's global RNG is untouched); yields a CPU generator."""
@@ -164,28 +148,6 @@ def _seeded(seed: int, device: torch.device) -> Iterator[torch.Generator]:
 def _progress(enabled: bool) -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                     TextColumn("{task.fields[info]}"), disable=not enabled)
-
-
-def load_vae(path: str | Path, device: torch.device | str = "cpu") -> tuple[VAE, dict[str, Any]]:
-    """Rebuild a VAE from ``vae.pt``; returns ``(vae in eval mode, meta)``."""
-    ckpt = torch.load(Path(path), map_location=device, weights_only=True)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != VAE_FORMAT:
-        raise ValueError(f"{path} is not a VAE checkpoint (format {VAE_FORMAT!r})")
-    meta = ckpt["meta"]
-    vae = VAE(meta["height_px"], meta["width_px"], meta["latent_dim"], channels=tuple(meta["channels"]))
-    vae.load_state_dict(ckpt["state_dict"])
-    return vae.to(device).eval(), meta
-
-
-def load_memory(path: str | Path, device: torch.device | str = "cpu") -> tuple[Memory, dict[str, Any]]:
-    """Rebuild the LSTM memory from ``memory.pt``; returns ``(memory in eval mode, meta)``."""
-    ckpt = torch.load(Path(path), map_location=device, weights_only=True)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != MEMORY_FORMAT:
-        raise ValueError(f"{path} is not a memory checkpoint (format {MEMORY_FORMAT!r})")
-    meta = ckpt["meta"]
-    memory = Memory(meta["latent_dim"], meta["hidden_dim"])
-    memory.load_state_dict(ckpt["state_dict"])
-    return memory.to(device).eval(), meta
 
 
 def _idx(episode: np.ndarray, ids: np.ndarray) -> torch.Tensor:
@@ -293,7 +255,7 @@ def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_
             if val["loss"] < best["loss"]:
                 best = {**val, "epoch": epoch}
                 stale = 0
-                _atomic_save({"format": VAE_FORMAT, "state_dict": vae.state_dict(), "meta": meta,
+                atomic_save({"format": VAE_FORMAT, "state_dict": vae.state_dict(), "meta": meta,
                               "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, path)
             else:
                 stale += 1
@@ -408,7 +370,7 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
             if val["loss"] < best["loss"]:
                 best = {**val, "epoch": epoch}
                 stale = 0
-                _atomic_save({"format": MEMORY_FORMAT, "state_dict": model.state_dict(), "meta": meta,
+                atomic_save({"format": MEMORY_FORMAT, "state_dict": model.state_dict(), "meta": meta,
                               "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, path)
             else:
                 stale += 1

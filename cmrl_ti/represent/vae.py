@@ -25,14 +25,23 @@ so that every transposed convolution lands exactly on the size its convolution s
 checks that the decoder's output shape equals the input shape.
 
 :func:`vae_loss` is the release's objective: summed squared error per image + ``lambda_kl`` * KL.
+:func:`normalize_depth` is the one depth preprocessing of training and inference; :func:`load_vae` rebuilds a
+``vae.pt`` checkpoint and :func:`atomic_save` writes checkpoints.
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
+
+VAE_FORMAT = "cmrl-vae/1"
+"""``format`` of ``vae.pt`` (written by ``represent/training.py:train_vae``)."""
 
 RELEASE_CHANNELS: tuple[int, ...] = (1, 8, 16, 32, 64, 128, 256)
 """Channel ladder of the official release (input channel first)."""
@@ -96,8 +105,8 @@ def normalize_depth(depth_m: torch.Tensor, max_range_m: float) -> torch.Tensor:
 
     The one preprocessing path of VAE training, the LSTM and the frozen encoder. Same shape as the input.
     """
-    d = torch.nan_to_num(depth_m.to(torch.float32), nan=0.0, posinf=0.0, neginf=0.0)
-    return (d / max_range_m).clamp_(0.0, 1.0)
+    x = depth_m.to(torch.float32) * (1.0 / max_range_m)  # a new tensor; the rest is in place
+    return x.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0).clamp_(0.0, 1.0)
 
 
 class VAE(nn.Module):
@@ -201,3 +210,29 @@ def vae_loss(x_hat: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar
     recon = (x_hat - target).pow(2).reshape(b, -1).sum(1).mean()
     kl = (-0.5 * (1.0 + logvar - mu.pow(2) - logvar.exp()).sum(1)).mean()
     return recon + lambda_kl * kl, recon, kl
+
+
+def atomic_save(obj: Any, path: str | Path) -> None:
+    """``torch.save`` to a temporary file in the same folder, fsync, then ``os.replace``: never a half file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_vae(path: str | Path, device: torch.device | str = "cpu") -> tuple[VAE, dict[str, Any]]:
+    """Rebuild a VAE from ``vae.pt``; returns ``(vae in eval mode, meta)``. Raises ``ValueError`` on another format."""
+    ckpt = torch.load(Path(path), map_location=device, weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != VAE_FORMAT:
+        raise ValueError(f"{path} is not a VAE checkpoint (format {VAE_FORMAT!r})")
+    meta = ckpt["meta"]
+    vae = VAE(meta["height_px"], meta["width_px"], meta["latent_dim"], channels=tuple(meta["channels"]))
+    vae.load_state_dict(ckpt["state_dict"])
+    return vae.to(device).eval(), meta

@@ -1,0 +1,76 @@
+"""``cmrl train vae`` and ``cmrl train lstm``: the representation stages on a recorded dataset."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from .common import CommandError, build_config, config_options
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train the representation (and, later, the policy)")
+    tsub = p.add_subparsers(dest="train_command", required=True, metavar="STAGE")
+    v = tsub.add_parser("vae", parents=[config_options()], help="fit the VAE on a dataset",
+                        description="Fit the VAE: raw depth in, the collision-aware image (--target ca, CaRL/CMRL) "
+                                    "or the raw image itself (--target raw, VanillaRL/MeRL) reconstructed.")
+    v.add_argument("--data", required=True, help="dataset folder (cmrl dataset collect)")
+    v.add_argument("--target", required=True, choices=("ca", "raw"), help="reconstruction target")
+    v.add_argument("--out", required=True, help="output folder, e.g. runs/NAME/vae")
+    v.add_argument("--seed", type=int, default=0, help="seed (split, initialisation, shuffling)")
+    v.set_defaults(func=run_vae)
+    m = tsub.add_parser("lstm", parents=[config_options()], help="fit the LSTM memory on a frozen VAE",
+                        description="Fit the LSTM on the frozen VAE's means to reconstruct the frames at t - T and "
+                                    "t (the VAE's target kind) through the frozen decoder.")
+    m.add_argument("--data", required=True, help="dataset folder")
+    m.add_argument("--vae", required=True, help="folder with vae.pt (cmrl train vae --out)")
+    m.add_argument("--out", required=True, help="output folder, e.g. runs/NAME/lstm")
+    m.add_argument("--seed", type=int, default=0, help="seed (use the VAE's to hold out the same episodes)")
+    m.set_defaults(func=run_lstm)
+
+
+def _dataset_and_config(args: argparse.Namespace):
+    from cmrl_ti.represent.dataset import load_dataset
+
+    ds = load_dataset(args.data)
+    cfg = build_config(args)
+    cam = ds.manifest["camera"]
+    if (cam["height_px"], cam["width_px"]) != (cfg.camera.height_px, cfg.camera.width_px):
+        raise CommandError(f"{args.data} holds {cam['height_px']}x{cam['width_px']} images, the camera is "
+                           f"{cfg.camera.height_px}x{cfg.camera.width_px} (profile {cfg.camera.profile!r}); "
+                           f"pass --profile {cam.get('profile', 'cpu')}")
+    return ds, cfg, float(cam["max_range_m"])
+
+
+def run_vae(args: argparse.Namespace) -> int:
+    from cmrl_ti import runtime
+    from cmrl_ti.represent.training import train_vae
+
+    ds, cfg, max_range = _dataset_and_config(args)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
+    target = ds.ca_m if args.target == "ca" else ds.raw_m
+    metrics = train_vae(ds.raw_m, target, ds.episode, max_range, cfg.represent.vae, Path(args.out),
+                        device=rt.torch_device, seed=args.seed,
+                        meta_extra={"target": args.target, "dataset": str(args.data), "seed": args.seed,
+                                    "camera_profile": ds.manifest["camera"].get("profile")})
+    print(json.dumps(metrics, indent=2, default=float))
+    return 0
+
+
+def run_lstm(args: argparse.Namespace) -> int:
+    from cmrl_ti import runtime
+    from cmrl_ti.represent.training import load_vae, train_memory
+
+    ds, cfg, max_range = _dataset_and_config(args)
+    vae_path = Path(args.vae) / "vae.pt"
+    if not vae_path.is_file():
+        raise CommandError(f"{args.vae} has no vae.pt (train one with `cmrl train vae`)")
+    rt = runtime.init(args.device, cpu_threads=args.threads)
+    _, meta = load_vae(vae_path)
+    target = ds.ca_m if meta.get("target") == "ca" else ds.raw_m
+    metrics = train_memory(ds.raw_m, target, ds.episode, ds.step, vae_path, max_range, cfg.represent.memory,
+                           Path(args.out), device=rt.torch_device, seed=args.seed,
+                           val_fraction=cfg.represent.vae.val_fraction)
+    print(json.dumps(metrics, indent=2, default=float))
+    return 0
