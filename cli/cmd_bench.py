@@ -32,12 +32,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(func=run_sim)
 
 
+def _sync() -> None:
+    """Wait for queued GPU work (Taichi and torch) so wall-clock timings mean something on CUDA."""
+    import taichi as ti
+    import torch
+
+    ti.sync()
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+
+
 def _timed(fn, repeats: int) -> float:
     """Seconds per call of ``fn`` over ``repeats`` calls (after one warm-up call)."""
     fn()
+    _sync()
     t0 = time.perf_counter()
     for _ in range(repeats):
         fn()
+    _sync()
     return (time.perf_counter() - t0) / repeats
 
 

@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
                                          progress=lambda p, k: bar.advance(tasks[p], k))
     timing.update(plan.timing_s)
     timing["wall_s"] = time.perf_counter() - t0
-    summary = summarize(plan, rows, args.policy, camera_signature(cfg.camera) | {"sampling": cfg.camera.sampling})
+    summary = summarize(plan, rows, args.policy, camera_signature(cfg.camera))
     from cmrl_ti.evaluate.report import format_table, write_report
 
     paths = write_report(Path(args.out), summary, rows, samples)

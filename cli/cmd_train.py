@@ -53,6 +53,7 @@ def run_vae(args: argparse.Namespace) -> int:
     metrics = train_vae(ds.raw_m, target, ds.episode, max_range, cfg.represent.vae, Path(args.out),
                         device=rt.torch_device, seed=args.seed,
                         meta_extra={"target": args.target, "dataset": str(args.data), "seed": args.seed,
+                                    "val_fraction": cfg.represent.vae.val_fraction,
                                     "camera_profile": ds.manifest["camera"].get("profile")})
     print(json.dumps(metrics, indent=2, default=float))
     return 0

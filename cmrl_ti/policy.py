@@ -73,7 +73,7 @@ def sha256_file(path: str | Path) -> str:
 
 def camera_signature(camera: CameraConfig) -> dict[str, Any]:
     """What a policy's input depends on: profile name, resolution, FOV and range."""
-    return {"profile": camera.profile, **{k: getattr(camera, k) for k in CAMERA_KEYS}}
+    return {"profile": camera.profile, "sampling": camera.sampling, **{k: getattr(camera, k) for k in CAMERA_KEYS}}
 
 
 def write_manifest(folder: str | Path, *, name: str, kind: str, camera: CameraConfig,
@@ -119,6 +119,8 @@ def check_camera(manifest: dict[str, Any], camera: CameraConfig, where: str) -> 
     want = manifest["camera"]
     have = camera_signature(camera)
     bad = [k for k in CAMERA_KEYS if k not in want or float(want[k]) != float(have[k])]
+    if "sampling" in want and want["sampling"] != camera.sampling:
+        bad.append("sampling")
     if bad:
         raise PolicyError(
             f"policy {where} was trained for camera profile {want.get('profile')!r} "

@@ -183,14 +183,20 @@ class TestWindows:
         perm = np.random.default_rng(0).permutation(episode.size)  # frames arrive in any order
         episode, step = episode[perm], step[perm]
         w = cut_windows(episode, step, L, T)
-        assert w.now_idx.shape == (6, L) and w.now_valid.all()
+        # Default stride L - T = 10: windows start at 0, 10, ..., 40 (the last ends at step 59).
+        assert w.now_idx.shape == (10, L) and w.now_valid.all()
         first = np.flatnonzero((w.episode == 3) & (w.start_step == 0))[0]
         assert w.past_valid[first].tolist() == [False] * T + [True] * (L - T)
         later = np.flatnonzero((w.episode == 7) & (w.start_step == 20))[0]
-        assert w.past_valid[later].all()
+        # The LSTM starts each window from zero: frames before the window (steps 10..19) are never targets.
+        assert w.past_valid[later].tolist() == [False] * T + [True] * (L - T)
         assert (episode[w.now_idx[later]] == 7).all() and (episode[w.past_idx[later]] == 7).all()
         assert step[w.now_idx[later]].tolist() == list(range(20, 40))
-        assert step[w.past_idx[later]].tolist() == [20 + k - T for k in range(L)]  # steps 10..29, before the window
+        valid_past = step[w.past_idx[later]][w.past_valid[later]]
+        assert valid_past.tolist() == list(range(20, 30))  # inside the window
+        # Every frame whose t - T exists in its episode is a past target in some window.
+        targets = {(int(episode[i]), int(step[i])) for i in w.now_idx[w.past_valid]}
+        assert targets == {(e, t) for e in (3, 7) for t in range(T, 60)}
 
     def test_short_episode_is_padded_and_tail_covered(self):
         episode = np.r_[np.zeros(5, int), np.ones(45, int)]
@@ -198,7 +204,7 @@ class TestWindows:
         w = cut_windows(episode, step, 20, 3)
         short = np.flatnonzero(w.episode == 0)[0]
         assert w.now_valid[short].sum() == 5 and w.past_valid[short].sum() == 2
-        assert sorted(w.start_step[w.episode == 1].tolist()) == [0, 20, 25]  # last window ends at step 44
+        assert sorted(w.start_step[w.episode == 1].tolist()) == [0, 17, 25]  # stride L - T = 17; last ends at 44
 
     def test_gaps_refused(self):
         with pytest.raises(ValueError, match="consecutive"):
@@ -351,7 +357,7 @@ def test_train_vae_and_memory_end_to_end(tmp_path):
     mm = train_memory(raw, ca, episode, step, tmp_path / "vae" / "vae.pt", 10.0, mcfg, tmp_path / "mem",
                       progress=False, val_fraction=0.25)
     assert (tmp_path / "mem" / "memory.pt").is_file() and np.isfinite(mm["best_val_loss"])
-    assert mm["train_windows"] == 6 and mm["val_windows"] == 2
+    assert mm["train_windows"] == 9 and mm["val_windows"] == 3  # 16-step episodes: windows at 0, 5, 8
     enc = FrozenEncoder.from_checkpoints(tmp_path / "vae" / "vae.pt", tmp_path / "mem" / "memory.pt", variant="cmrl")
     assert enc.feature_dim == 16 and enc.horizon_steps == 3
     assert enc(torch.from_numpy(raw[:3]), torch.ones(3, dtype=torch.bool)).shape == (3, 16)

@@ -136,6 +136,7 @@ def test_nan_state_ends_the_episode_and_never_reaches_the_learner(rt):
     assert dones.tolist() == [0, 1]
     assert torch.isfinite(obs["policy"]).all() and torch.isfinite(rew).all()
     assert extras["log"]["Episode/diverged_rate"].tolist() == [1.0]
+    assert extras["time_outs"].tolist() == [0.0, 1.0]  # bootstrapped, not learned as a terminal
     assert torch.isfinite(env.world.vel_w).all()
 
 

@@ -7,7 +7,8 @@ time, path length, mean speed, jerk energy. Aggregated per (policy, preset):
   population standard deviation over repetitions (per radius too, for the density figure);
 - average speed over successful flights (the paper's "average speed");
 - AvoidBench: path excess ``(flown - shortest) / shortest`` and average goal velocity ``shortest / time`` over
-  successful flights, energy ``jerk_sum / shortest`` over successful flights, relative end distance
+  successful flights (a flight ends on entering the arrival sphere, ``arrive_radius_m`` short of the goal the
+  shortest path runs to, so a perfect straight flight scores about -0.4 m / shortest, -1.4 % at 28 m), energy ``jerk_sum / shortest`` over successful flights, relative end distance
   ``end distance / start-goal distance`` over all flights.
 """
 

@@ -111,7 +111,9 @@ def draw_endpoints(scene: Scene, count: int, seed: int, arena: ArenaConfig, body
         gap = np.linalg.norm(p[:, None, :2] - cyl[None, :, :2], axis=-1) - cyl[None, :, 2]
         return gap.min(axis=1) >= arena.endpoint_clearance_m
 
-    while len(starts) < count:
+    for _ in range(200):
+        if len(starts) >= count:
+            break
         m = 4 * (count - len(starts)) + 8
         s = rng.uniform(arena.start_min_m, arena.start_max_m, size=(m, 3))
         g = rng.uniform(arena.goal_min_m, arena.goal_max_m, size=(m, 3))
@@ -124,6 +126,9 @@ def draw_endpoints(scene: Scene, count: int, seed: int, arena: ArenaConfig, body
                 starts.append(a)
                 goals.append(b)
                 lengths.append(length)
+    if len(starts) < count:
+        raise ValueError(f"scene {scene.preset} seed {scene.seed}: found only {len(starts)} of {count} start/goal "
+                         f"pairs clear of cylinders and connected; is the start or goal area blocked?")
     return np.array(starts[:count]), np.array(goals[:count]), np.array(lengths[:count])
 
 

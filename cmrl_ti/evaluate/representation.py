@@ -90,7 +90,9 @@ def evaluate_vae(vae_dir: str | Path, cfg: Config, *, data=None, thin: tuple[tor
     out: dict[str, Any] = {"vae": str(vae_dir), "target": meta.get("target"),
                            "resolution": [meta["height_px"], meta["width_px"]]}
     if data is not None:
-        _, val_eps = split_by_episode(data.episode, cfg.represent.vae.val_fraction, meta.get("seed", 0))
+        # The split the VAE was trained with (recorded by `cmrl train vae`), so no training frame counts as held out.
+        val_fraction = float(meta.get("val_fraction", cfg.represent.vae.val_fraction))
+        _, val_eps = split_by_episode(data.episode, val_fraction, int(meta.get("seed", 0)))
         sel = np.isin(data.episode, val_eps)
         target = data.ca_m if meta.get("target") == "ca" else data.raw_m
         recon = reconstruct(vae, torch.as_tensor(data.raw_m[sel], device=device), max_range)

@@ -188,11 +188,14 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
             progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Record ``episodes`` whole episodes from the parallel environments of ``world``.
 
+    Exactly ``episodes`` episodes are started and every one is flown to its end (no new episode starts once
+    that many have), so long, successful flights are not under-represented against early failures.
+
     Args:
         world: A :class:`cmrl_ti.sim.world.World` (its episodes restart as they end).
         policy: Depth + state -> actions (see :class:`cmrl_ti.policy.Policy`).
         ca: Collision-aware processor, ``ca(depth_m (N, H, W)) -> (N, H, W)``.
-        episodes: Episodes to record (finished ones; episodes still running at the end are dropped).
+        episodes: Episodes to record.
         writer: Destination.
         max_steps: Episode time limit in steps (default: the configuration's).
         progress: Called with 1 for every recorded episode.
@@ -206,16 +209,18 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
     world.reset()
     if hasattr(policy, "reset"):
         policy.reset(torch.ones(n, dtype=torch.bool, device=world.device))
+    active = torch.arange(n, device=world.device) < episodes
+    started = int(active.sum())
     buffers: list[dict[str, list]] = [{"raw": [], "ca": [], "state": [], "action": []} for _ in range(n)]
     recorded = 0
     while recorded < episodes:
         depth = world.render()
         state = navigation.observation(world, cfg.reward)
-        actions = policy(depth, state)
+        actions = torch.where(active[:, None], policy(depth, state), torch.zeros_like(state[:, :4]))
         ca_m = ca(depth)
         raw_np, ca_np = depth.cpu().numpy(), ca_m.cpu().numpy()
         st_np, act_np = state.cpu().numpy(), actions.detach().cpu().numpy()
-        for e in range(n):
+        for e in active.nonzero().flatten().tolist():
             b = buffers[e]
             b["raw"].append(raw_np[e].copy())
             b["ca"].append(ca_np[e].copy())
@@ -223,20 +228,25 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
             b["action"].append(act_np[e].copy())
         event = world.step(actions)
         lengths = torch.tensor([len(b["raw"]) for b in buffers], device=world.device)
-        ended = (event != dynamics.EVENT_NONE) | (lengths >= limit)
+        ended = active & ((event != dynamics.EVENT_NONE) | (lengths >= limit))
         ids = ended.nonzero().flatten()
         for e in ids.tolist():
-            if recorded < episodes:
-                b = buffers[e]
-                seed = int(world.scenes.scenes[int(world.env_scene[e])].seed) if world.scenes.scenes else 0
-                writer.add_episode(np.stack(b["raw"]), np.stack(b["ca"]), np.stack(b["state"]),
-                                   np.stack(b["action"]), seed)
-                recorded += 1
-                if progress is not None:
-                    progress(1)
+            b = buffers[e]
+            seed = int(world.scenes.scenes[int(world.env_scene[e])].seed) if world.scenes.scenes else 0
+            writer.add_episode(np.stack(b["raw"]), np.stack(b["ca"]), np.stack(b["state"]), np.stack(b["action"]),
+                               seed)
+            recorded += 1
+            if progress is not None:
+                progress(1)
             buffers[e] = {"raw": [], "ca": [], "state": [], "action": []}
         if len(ids):
-            world.reset(ids)
+            restart = ids[: max(0, episodes - started)]
+            started += len(restart)
+            active[ids] = False
+            active[restart] = True
+            world.reset(restart)
             if hasattr(policy, "reset"):
-                policy.reset(ended)
+                mask = torch.zeros(n, dtype=torch.bool, device=world.device)
+                mask[restart] = True
+                policy.reset(mask)
     return writer.close()

@@ -78,7 +78,7 @@ class Windows:
     past_idx: np.ndarray
     """Frame T steps earlier in the same episode (possibly before the window start); arbitrary where invalid."""
     past_valid: np.ndarray
-    """True where the frame T steps earlier exists: absolute step - T >= the episode's first step (0)."""
+    """True where the frame T steps earlier was seen in this window: position >= T (hence also step - T >= 0)."""
     now_valid: np.ndarray
     """False on the padding of episodes shorter than the window."""
     episode: np.ndarray
@@ -92,13 +92,15 @@ def cut_windows(episode: np.ndarray, step: np.ndarray, sequence_length: int, hor
     """Cut every episode into windows of ``sequence_length`` steps.
 
     Frames are ordered by episode, then step; steps within an episode must be consecutive. Windows start every
-    ``stride`` steps (default: ``sequence_length``, no overlap), plus one window aligned to the episode's end
-    so that no frame is left out; an episode shorter than a window gives one padded window. The LSTM starts
-    each window from a zero state, and position k of a window that starts at step s has a valid past iff
-    ``s + k - T`` is a recorded step of its episode; its past target is that frame, gathered by index.
+    ``stride`` steps (default ``sequence_length - T``: consecutive windows overlap by T so that every frame is a
+    past target once), plus one window aligned to the episode's end so that no frame is left out; an episode
+    shorter than a window gives one padded window. The LSTM starts each window from a zero state, so position
+    k has a valid past only where the frame T steps earlier lies inside the window (``k >= T``) and, a fortiori,
+    inside the episode (``s + k - T >= 0``): the memory is never asked to reconstruct a frame it has not seen,
+    neither zero padding before the episode start (the release's bug) nor frames before the window start.
     """
     L, T = int(sequence_length), int(horizon_steps)
-    stride = L if stride is None else int(stride)
+    stride = max(1, L - T) if stride is None else int(stride)
     if L < 1 or T < 1 or stride < 1:
         raise ValueError(f"sequence_length, horizon_steps and stride must be >= 1, got {L}, {T}, {stride}")
     order = np.lexsort((step, episode))
@@ -119,7 +121,7 @@ def cut_windows(episode: np.ndarray, step: np.ndarray, sequence_length: int, hor
         out["now"].append(order[a + np.minimum(pos, n - 1)])
         out["past"].append(order[a + np.clip(past, 0, n - 1)])
         out["nv"].append(pos < n)
-        out["pv"].append((past >= 0) & (pos < n))
+        out["pv"].append((past >= 0) & (pos < n) & (np.arange(L)[None, :] >= T))
         out["ep"].append(np.full(len(starts), ep_sorted[a]))
         out["start"].append(steps[0] + np.asarray(starts))
     cat = {k: np.concatenate(v) for k, v in out.items()}

@@ -195,17 +195,3 @@ def step_kernel(
             omega_b[e, 1] = dpitch * cr + dyaw * cp * sr
             omega_b[e, 2] = -dpitch * sr + dyaw * cp * cr
             euler_rad[e, 0], euler_rad[e, 1], euler_rad[e, 2] = roll1, pitch1, yaw1
-
-
-@ti.kernel
-def attitude_kernel(acc_w: ti.types.ndarray(dtype=ti.f32, ndim=2), euler_rad: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                    gravity: ti.f32):
-    """Set roll and pitch from ``a + g`` at the stored yaw (used after resets)."""
-    for e in range(acc_w.shape[0]):
-        yaw = euler_rad[e, 2]
-        cs, sn = ti.cos(yaw), ti.sin(yaw)
-        fx = cs * acc_w[e, 0] + sn * acc_w[e, 1]
-        fy = -sn * acc_w[e, 0] + cs * acc_w[e, 1]
-        fz = acc_w[e, 2] + gravity
-        euler_rad[e, 1] = ti.atan2(fx, fz)
-        euler_rad[e, 0] = ti.atan2(-fy, ti.sqrt(fx * fx + fz * fz))

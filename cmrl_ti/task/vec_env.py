@@ -113,7 +113,10 @@ class CmrlVecEnv(VecEnv):
         terminated = event != dynamics.EVENT_NONE
         truncated = (self.episode_length_buf >= self.max_episode_length) & ~terminated
         dones = terminated | truncated
-        extras: dict = {"time_outs": truncated.to(torch.float32), "log": {}}
+        # A diverged state is flagged as a time-out too: PPO bootstraps it from the value estimate instead of
+        # learning a terminal from a state the simulator could not integrate.
+        diverged = event == dynamics.EVENT_DIVERGED
+        extras: dict = {"time_outs": (truncated | diverged).to(torch.float32), "log": {}}
         done_ids = dones.nonzero(as_tuple=False).squeeze(-1)
         if done_ids.numel() > 0:
             extras["log"] = self._episode_log(event[done_ids], truncated[done_ids], done_ids)
