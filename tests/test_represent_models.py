@@ -365,3 +365,19 @@ def test_train_vae_and_memory_end_to_end(tmp_path):
         FrozenEncoder.from_checkpoints(tmp_path / "vae" / "vae.pt", tmp_path / "mem" / "memory.pt", variant="merl")
     with pytest.raises(ValueError, match="trained on 32x32 at 10.0 m"):
         train_memory(raw, ca, episode, step, tmp_path / "vae" / "vae.pt", 12.0, mcfg, tmp_path / "m2", progress=False)
+
+
+def test_checkpoints_carry_a_content_hash_that_loading_checks(tmp_path):
+    import torch as _torch
+
+    raw, ca, episode, step = tiny_dataset()
+    train_vae(raw, ca, episode, 10.0, VAEConfig(latent_dim=8, batch_size=16, max_epochs=1, val_fraction=0.25),
+              tmp_path / "vae", progress=False, log_images_every=0)
+    path = tmp_path / "vae" / "vae.pt"
+    ckpt = _torch.load(path, weights_only=True)
+    assert len(ckpt["content_sha256"]) == 64
+    load_vae(path)
+    ckpt["meta"]["max_range_m"] = 12.0  # edited metadata: refused
+    _torch.save(ckpt, path)
+    with pytest.raises(ValueError, match="content hash"):
+        load_vae(path)

@@ -126,6 +126,11 @@ def load_memory(path: str | Path, device: torch.device | str = "cpu") -> tuple[M
     ckpt = torch.load(Path(path), map_location=device, weights_only=True)
     if not isinstance(ckpt, dict) or ckpt.get("format") != MEMORY_FORMAT:
         raise ValueError(f"{path} is not a memory checkpoint (format {MEMORY_FORMAT!r})")
+    if "content_sha256" in ckpt:
+        from .training import checkpoint_hash  # here: training imports this module
+
+        if checkpoint_hash(ckpt, "memory") != ckpt["content_sha256"]:
+            raise ValueError(f"{path}: content hash mismatch (weights or metadata modified); retrain or restore it")
     meta = ckpt["meta"]
     memory = Memory(meta["latent_dim"], meta["hidden_dim"])
     memory.load_state_dict(ckpt["state_dict"])

@@ -45,6 +45,18 @@ EVAL_BATCH = 256
 # ----------------------------------------------------------------------------------------------------------------------
 
 
+def _with_hash(ckpt: dict[str, Any], part: str) -> dict[str, Any]:
+    """Add ``content_sha256`` (weights + meta + config, see :func:`checkpoint_hash`) to a checkpoint dict."""
+    return {**ckpt, "content_sha256": checkpoint_hash(ckpt, part)}
+
+
+def checkpoint_hash(ckpt: dict[str, Any], part: str) -> str:
+    """Content hash of a ``vae.pt`` / ``memory.pt`` checkpoint: its weights, meta and config."""
+    from .encoder import content_hash
+
+    return content_hash({part: ckpt["state_dict"]}, {"meta": ckpt["meta"], "config": ckpt["config"]})
+
+
 def _check_frames(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray,
                   step: np.ndarray | None = None) -> None:
     if raw_m.ndim != 3:
@@ -257,8 +269,8 @@ def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_
             if val["loss"] < best["loss"]:
                 best = {**val, "epoch": epoch}
                 stale = 0
-                atomic_save({"format": VAE_FORMAT, "state_dict": vae.state_dict(), "meta": meta,
-                              "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, path)
+                atomic_save(_with_hash({"format": VAE_FORMAT, "state_dict": vae.state_dict(), "meta": meta,
+                                        "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, "vae"), path)
             else:
                 stale += 1
             bar.update(task, advance=1, info=f"train {train['loss']:.1f}  val {val['loss']:.1f}  lr {lr:.1e}")
@@ -372,8 +384,9 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
             if val["loss"] < best["loss"]:
                 best = {**val, "epoch": epoch}
                 stale = 0
-                atomic_save({"format": MEMORY_FORMAT, "state_dict": model.state_dict(), "meta": meta,
-                              "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, path)
+                atomic_save(_with_hash({"format": MEMORY_FORMAT, "state_dict": model.state_dict(), "meta": meta,
+                                        "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, "memory"),
+                            path)
             else:
                 stale += 1
             bar.update(task, advance=1, info=f"train {train['loss']:.1f}  val {val['loss']:.1f}")

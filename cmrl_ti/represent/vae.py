@@ -232,6 +232,11 @@ def load_vae(path: str | Path, device: torch.device | str = "cpu") -> tuple[VAE,
     ckpt = torch.load(Path(path), map_location=device, weights_only=True)
     if not isinstance(ckpt, dict) or ckpt.get("format") != VAE_FORMAT:
         raise ValueError(f"{path} is not a VAE checkpoint (format {VAE_FORMAT!r})")
+    if "content_sha256" in ckpt:
+        from .training import checkpoint_hash  # here: training imports this module
+
+        if checkpoint_hash(ckpt, "vae") != ckpt["content_sha256"]:
+            raise ValueError(f"{path}: content hash mismatch (weights or metadata modified); retrain or restore it")
     meta = ckpt["meta"]
     vae = VAE(meta["height_px"], meta["width_px"], meta["latent_dim"], channels=tuple(meta["channels"]))
     vae.load_state_dict(ckpt["state_dict"])
