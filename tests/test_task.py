@@ -173,3 +173,20 @@ def test_vec_env_drives_rsl_rl_on_policy_runner(rt, tmp_path):
     assert runner.current_learning_iteration == 1
     assert any(not torch.equal(a, b) for a, b in zip(before, after))
     assert any(p.name.startswith("model_") for p in tmp_path.iterdir())
+
+
+def test_frozen_encoder_plugs_into_the_feature_slot(rt):
+    from cmrl_ti.represent.encoder import FrozenEncoder
+
+    enc = FrozenEncoder.random(64, 64, 10.0, seed=0)
+    env = make_env(n=3, max_episode_s=0.3, features=enc)
+    obs = env.get_observations()["policy"]
+    assert obs.shape == (3, 14 + enc.feature_dim) and enc.feature_dim == 256
+    first = obs[:, 14:].clone()
+    obs, _, dones, _ = env.step(torch.zeros(3, 4))
+    assert not torch.equal(obs["policy"][:, 14:], first)  # the memory moved on
+    for _ in range(2):
+        obs, _, dones, _ = env.step(torch.zeros(3, 4))
+    assert dones.tolist() == [1, 1, 1]
+    # After the auto-reset the memory restarted: features equal the very first ones (same start, same view).
+    assert torch.allclose(obs["policy"][:, 14:], first, atol=1e-6)
