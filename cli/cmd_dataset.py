@@ -33,7 +33,7 @@ def run_collect(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
     from cmrl_ti import runtime
-    from cmrl_ti.config import to_dict
+    from cmrl_ti.config_io import to_dict
     from cmrl_ti.policy import camera_signature, load_policy
     from cmrl_ti.represent.dataset import DatasetWriter, collect
     from cmrl_ti.sim.scene import generate_pool

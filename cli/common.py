@@ -7,7 +7,8 @@ import json
 import sys
 from typing import Any
 
-from cmrl_ti.config import Config, load_config
+from cmrl_ti.config import Config
+from cmrl_ti.config_io import load_config
 
 
 class CommandError(RuntimeError):

@@ -6,8 +6,8 @@ import dataclasses
 
 import pytest
 
-from cmrl_ti.config import (CAMERA_PROFILES, SCENE_PRESETS, Config, ConfigError, ScenePreset, from_dict, load_config,
-                            save_yaml, to_dict)
+from cmrl_ti.config import CAMERA_PROFILES, SCENE_PRESETS, Config, ConfigError, ScenePreset
+from cmrl_ti.config_io import from_dict, load_config, save_yaml, to_dict
 
 
 def test_defaults_match_the_paper_and_release():

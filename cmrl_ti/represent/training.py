@@ -29,7 +29,8 @@ import torch
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch.utils.tensorboard import SummaryWriter
 
-from ..config import MemoryConfig, VAEConfig, to_dict
+from ..config import MemoryConfig, VAEConfig
+from ..config_io import to_dict
 from ..policy import sha256_file
 from .memory import MEMORY_FORMAT, Memory, load_memory, memory_loss
 from .vae import VAE, VAE_FORMAT, atomic_save, load_vae, normalize_depth, vae_loss
