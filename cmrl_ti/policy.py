@@ -21,6 +21,7 @@ from typing import Any, Callable, Protocol
 import torch
 
 from .config import CameraConfig, Config
+from .fileio import atomic_write_text
 
 POLICY_FORMAT = "cmrl-policy/1"
 MANIFEST = "manifest.json"
@@ -83,7 +84,7 @@ def write_manifest(folder: str | Path, *, name: str, kind: str, camera: CameraCo
     manifest = {"format": POLICY_FORMAT, "name": name, "kind": kind, "camera": camera_signature(camera),
                 "params": params or {}, "files": {f: sha256_file(folder / f) for f in files}, **extra}
     path = folder / MANIFEST
-    path.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     return path
 
 

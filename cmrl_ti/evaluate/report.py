@@ -14,13 +14,14 @@ import csv
 import io
 import json
 import math
-import os
 import re
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
+
+from ..fileio import atomic_write, atomic_write_text
 
 RESULTS_FORMAT = "cmrl-results/1"
 """Value of the ``"format"`` key of results.json."""
@@ -47,18 +48,6 @@ _INT_COLUMNS = frozenset({"repetition", "flight", "scene_seed"})
 _BOOL_COLUMNS = frozenset({"success"})
 _DASH = "\u2013"  # en dash: "no value" in the table
 _SPEED_MAX_MPS = 4.0  # shared colour scale of the trajectory figure
-
-
-def _atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
-    """Call ``write(tmp)`` on a temporary file beside ``path``, then move it onto ``path``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -141,7 +130,7 @@ def write_results_json(summary: dict, path: str | Path) -> None:
     preset without a successful flight); where null is not allowed the validation fails and says so.
     """
     text = _results_text(summary)
-    _atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+    atomic_write_text(path, text)
 
 
 def _results_text(summary: dict) -> str:
@@ -189,7 +178,7 @@ def write_flights_csv(rows: Sequence[dict], path: str | Path) -> None:
             ``success`` that disagrees with ``outcome == "arrive"``.
     """
     text = _flights_csv_text(rows)
-    _atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8", newline=""))
+    atomic_write_text(path, text)
 
 
 def _flights_csv_text(rows: Sequence[dict]) -> str:
@@ -320,7 +309,7 @@ def _pick(wanted: Sequence[str], available: Sequence[str]) -> list[str]:
 def _save(fig, path: str | Path) -> None:
     from matplotlib import pyplot as plt
 
-    _atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+    atomic_write(path, lambda f: fig.savefig(f, format="png"))
     plt.close(fig)
 
 
@@ -437,9 +426,9 @@ def write_report(out_dir: str | Path, summary: dict, rows: Sequence[dict], sampl
              "density": out / "density.png", "trajectories": out / "trajectories.png"}
     results_text, csv_text, table = _results_text(summary), _flights_csv_text(rows), format_table(summary)
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(paths["results"], lambda tmp: tmp.write_text(results_text, encoding="utf-8"))
-    _atomic_write(paths["flights"], lambda tmp: tmp.write_text(csv_text, encoding="utf-8", newline=""))
-    _atomic_write(paths["table"], lambda tmp: tmp.write_text(table, encoding="utf-8"))
+    atomic_write_text(paths["results"], results_text)
+    atomic_write_text(paths["flights"], csv_text)
+    atomic_write_text(paths["table"], table)
     plot_density(summary, paths["density"])
     plot_trajectories(samples, paths["trajectories"])
     return paths

@@ -20,14 +20,14 @@ not match.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 import torch
+
+from ..fileio import atomic_write, atomic_write_text
 
 DATASET_FORMAT = "cmrl-dataset/1"
 MANIFEST = "manifest.json"
@@ -43,19 +43,6 @@ def to_mm(depth_m: np.ndarray) -> np.ndarray:
 def to_m(depth_mm: np.ndarray) -> np.ndarray:
     """uint16 millimetres -> float32 metres."""
     return np.asarray(depth_mm, np.float32) / MM_PER_M
-
-
-def _atomic_write_bytes(path: Path, write: Callable[[Any], None], suffix: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _sha256(path: Path) -> str:
@@ -135,7 +122,7 @@ class DatasetWriter:
         arrays = {k: np.concatenate([e[k] for e in self._buffer]) for k in self._buffer[0]}
         name = f"shard-{len(self.manifest['shards']):05d}.npz"
         path = self.out_dir / name
-        _atomic_write_bytes(path, lambda f: np.savez_compressed(f, **arrays), ".npz")
+        atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
         self.manifest["shards"].append({"file": name, "frames": int(len(arrays["step"])),
                                         "episodes": len(self._buffer), "sha256": _sha256(path)})
         self.manifest["frames"] += int(len(arrays["step"]))
@@ -150,7 +137,7 @@ class DatasetWriter:
 
     def _write_manifest(self) -> None:
         text = json.dumps(self.manifest, indent=2, sort_keys=True) + "\n"
-        _atomic_write_bytes(self.out_dir / MANIFEST, lambda f: f.write(text.encode()), ".json")
+        atomic_write_text(self.out_dir / MANIFEST, text)
 
 
 def read_manifest(path: str | Path) -> dict[str, Any]:

@@ -33,6 +33,7 @@ from typing import Any
 import torch
 
 from ..config import CameraConfig
+from ..fileio import atomic_write_text
 from .memory import Memory, State, load_memory
 from .vae import VAE, atomic_save, load_vae, normalize_depth
 
@@ -203,7 +204,7 @@ class FrozenEncoder:
         cfg = self.config()
         cfg["content_sha256"] = content_hash(weights, cfg)
         atomic_save(weights, folder / WEIGHTS_FILE)
-        (folder / CONFIG_FILE).write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n")
+        atomic_write_text(folder / CONFIG_FILE, json.dumps(cfg, indent=2, sort_keys=True) + "\n")
         return folder
 
     @classmethod

@@ -31,14 +31,14 @@ checks that the decoder's output shape equals the input shape.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
+
+from ..fileio import atomic_write
 
 VAE_FORMAT = "cmrl-vae/1"
 """``format`` of ``vae.pt`` (written by ``represent/training.py:train_vae``)."""
@@ -213,18 +213,8 @@ def vae_loss(x_hat: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar
 
 
 def atomic_save(obj: Any, path: str | Path) -> None:
-    """``torch.save`` to a temporary file in the same folder, fsync, then ``os.replace``: never a half file."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """``torch.save`` atomically (see :mod:`cmrl_ti.fileio`): never a half-written checkpoint."""
+    atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def load_vae(path: str | Path, device: torch.device | str = "cpu") -> tuple[VAE, dict[str, Any]]:

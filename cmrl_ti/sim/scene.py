@@ -30,6 +30,7 @@ from scipy.stats import qmc
 
 from cmrl_ti.config import AirframeConfig, ArenaConfig, Config, scene_preset
 
+from ..fileio import atomic_write_text
 from .paths import shortest_path, shortest_path_length_m
 
 __all__ = ["SCENE_FORMAT", "Scene", "derive_seed", "generate_pool", "generate_scene", "shortest_path",
@@ -271,13 +272,7 @@ class Scene:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the scene as JSON atomically (temporary file in the same folder, then ``os.replace``)."""
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            tmp.write_text(self.to_json_text())
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        atomic_write_text(path, self.to_json_text())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> Scene:
