@@ -27,6 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="flights per layout (default: the protocol's; with --scene: 1, its own start and goal)")
     p.add_argument("--repetitions", type=int, default=None, help="override the protocol's repetitions")
     p.add_argument("--batch-envs", type=int, default=4096, help="flights flown in parallel (default 4096)")
+    p.add_argument("--plan-cache", default=None, metavar="DIR",
+                   help="cache of layouts, endpoints and shortest paths (default ~/.cache/cmrl_ti/plans; 'off')")
     p.add_argument("--out", help="output folder, e.g. results/NAME")
     p.set_defaults(func=run)
     esub = p.add_subparsers(dest="eval_command", required=False, metavar="[repr]")
@@ -73,8 +75,12 @@ def run(args: argparse.Namespace) -> int:
         else:
             spec = make_protocol(args.protocol, parse_presets(args.envs), args.seed, repetitions=args.repetitions,
                                  flights=args.flights)
+            from cmrl_ti.evaluate.plan_cache import cached_plan, default_cache_dir
+
             task = bar.add_task("layouts and shortest paths", total=None)
-            plan = build_plan(spec, cfg, progress=lambda done, total: bar.update(task, completed=done, total=total))
+            cache = None if args.plan_cache == "off" else Path(args.plan_cache or default_cache_dir())
+            plan = cached_plan(spec, cfg, cache, lambda: build_plan(
+                spec, cfg, progress=lambda done, total: bar.update(task, completed=done, total=total)))
         tasks = {p: bar.add_task(f"flying {p}", total=plan.size) for p in args.policy}
         from cmrl_ti.evaluate.runner import evaluate
 

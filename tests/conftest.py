@@ -30,3 +30,9 @@ def make_scene(cylinders, start=(0.0, 1.0, 3.0), goal=(0.0, 29.0, 3.0), **kw):
 def f32(*rows):
     """A contiguous float32 tensor from nested rows."""
     return torch.tensor(rows, dtype=torch.float32).contiguous()
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path_factory, monkeypatch):
+    """Keep plan caches (``$XDG_CACHE_HOME/cmrl_ti``) out of the user's home during tests."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path_factory.getbasetemp() / "xdg-cache"))

@@ -206,3 +206,30 @@ def test_eval_cli_refuses_bad_policy_before_flying(rt, tmp_path, capsys):
 
 
 
+
+
+def test_plan_cache_returns_the_identical_plan(tmp_path):
+    from cmrl_ti.evaluate.plan_cache import cached_plan, plan_key
+    from cmrl_ti.evaluate.protocol import build_plan, make_protocol
+
+    cfg = Config()
+    spec = make_protocol("quick", ("mixed",), seed=5, repetitions=1, flights=2)
+    calls = []
+
+    def build():
+        calls.append(1)
+        return build_plan(spec, cfg, workers=1)
+
+    a = cached_plan(spec, cfg, tmp_path, build)
+    b = cached_plan(spec, cfg, tmp_path, build)
+    assert len(calls) == 1 and b.timing_s.get("plan_cached") == 1.0
+    for name in ("scene_index", "radius_m", "repetition", "flight", "start_m", "goal_m", "shortest_path_m"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.preset == b.preset and [s.to_json_text() for s in a.scenes] == [s.to_json_text() for s in b.scenes]
+    # Another seed is another key; a corrupt entry is rebuilt.
+    other = make_protocol("quick", ("mixed",), seed=6, repetitions=1, flights=2)
+    assert plan_key(other, cfg) != plan_key(spec, cfg)
+    entry = next(tmp_path.iterdir())
+    entry.write_bytes(b"not a plan")
+    cached_plan(spec, cfg, tmp_path, build)
+    assert len(calls) == 2
