@@ -24,7 +24,6 @@ refuses an encoder made for another resolution, range or variant.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -34,6 +33,7 @@ import torch
 
 from ..config import CameraConfig
 from ..fileio import atomic_write_text
+from .checkpoint import content_hash
 from .memory import Memory, State, load_memory
 from .vae import VAE, atomic_save, load_vae, normalize_depth
 
@@ -52,19 +52,6 @@ VARIANTS: dict[str, tuple[str | None, bool]] = {
 
 def _state_dicts(vae: VAE, memory: Memory | None) -> dict[str, Any]:
     return {"vae": vae.state_dict(), "memory": None if memory is None else memory.state_dict()}
-
-
-def content_hash(weights: dict[str, Any], config: dict[str, Any]) -> str:
-    """sha256 over every tensor (key order of each state dict; key name, then ``tensor.numpy().tobytes()``, C
-    order whatever the memory format) followed by the config as sorted-key JSON (without the hash itself)."""
-    h = hashlib.sha256()
-    for part in ("vae", "memory"):
-        for key, t in (weights.get(part) or {}).items():
-            h.update(f"{part}.{key}".encode())
-            h.update(t.detach().cpu().contiguous().numpy().tobytes())
-    cfg = {k: v for k, v in config.items() if k != "content_sha256"}
-    h.update(json.dumps(cfg, sort_keys=True).encode())
-    return h.hexdigest()
 
 
 class FrozenEncoder:

@@ -15,6 +15,8 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
+from .checkpoint import read_checkpoint
+
 MEMORY_FORMAT = "cmrl-memory/1"
 """``format`` of ``memory.pt`` (written by ``represent/training.py:train_memory``)."""
 
@@ -123,14 +125,7 @@ def memory_loss(decoder: Callable[[torch.Tensor], torch.Tensor], z_past: torch.T
 
 def load_memory(path: str | Path, device: torch.device | str = "cpu") -> tuple[Memory, dict[str, Any]]:
     """Rebuild the LSTM memory from ``memory.pt``; returns ``(memory in eval mode, meta)``."""
-    ckpt = torch.load(Path(path), map_location=device, weights_only=True)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != MEMORY_FORMAT:
-        raise ValueError(f"{path} is not a memory checkpoint (format {MEMORY_FORMAT!r})")
-    if "content_sha256" in ckpt:
-        from .training import checkpoint_hash  # here: training imports this module
-
-        if checkpoint_hash(ckpt, "memory") != ckpt["content_sha256"]:
-            raise ValueError(f"{path}: content hash mismatch (weights or metadata modified); retrain or restore it")
+    ckpt = read_checkpoint(path, MEMORY_FORMAT, "memory", device)
     meta = ckpt["meta"]
     memory = Memory(meta["latent_dim"], meta["hidden_dim"])
     memory.load_state_dict(ckpt["state_dict"])

@@ -32,6 +32,7 @@ from torch.utils.tensorboard import SummaryWriter
 from ..config import MemoryConfig, VAEConfig
 from ..config_io import to_dict
 from ..policy import sha256_file
+from .checkpoint import with_hash
 from .memory import MEMORY_FORMAT, Memory, load_memory, memory_loss
 from .vae import VAE, VAE_FORMAT, atomic_save, load_vae, normalize_depth, vae_loss
 
@@ -44,18 +45,6 @@ EVAL_BATCH = 256
 # ----------------------------------------------------------------------------------------------------------------------
 # Data plumbing
 # ----------------------------------------------------------------------------------------------------------------------
-
-
-def _with_hash(ckpt: dict[str, Any], part: str) -> dict[str, Any]:
-    """Add ``content_sha256`` (weights + meta + config, see :func:`checkpoint_hash`) to a checkpoint dict."""
-    return {**ckpt, "content_sha256": checkpoint_hash(ckpt, part)}
-
-
-def checkpoint_hash(ckpt: dict[str, Any], part: str) -> str:
-    """Content hash of a ``vae.pt`` / ``memory.pt`` checkpoint: its weights, meta and config."""
-    from .encoder import content_hash
-
-    return content_hash({part: ckpt["state_dict"]}, {"meta": ckpt["meta"], "config": ckpt["config"]})
 
 
 def _check_frames(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray,
@@ -270,7 +259,7 @@ def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_
             if val["loss"] < best["loss"]:
                 best = {**val, "epoch": epoch}
                 stale = 0
-                atomic_save(_with_hash({"format": VAE_FORMAT, "state_dict": vae.state_dict(), "meta": meta,
+                atomic_save(with_hash({"format": VAE_FORMAT, "state_dict": vae.state_dict(), "meta": meta,
                                         "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, "vae"), path)
             else:
                 stale += 1
@@ -385,7 +374,7 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
             if val["loss"] < best["loss"]:
                 best = {**val, "epoch": epoch}
                 stale = 0
-                atomic_save(_with_hash({"format": MEMORY_FORMAT, "state_dict": model.state_dict(), "meta": meta,
+                atomic_save(with_hash({"format": MEMORY_FORMAT, "state_dict": model.state_dict(), "meta": meta,
                                         "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, "memory"),
                             path)
             else:

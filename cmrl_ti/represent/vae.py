@@ -39,6 +39,7 @@ import torch
 from torch import nn
 
 from ..fileio import atomic_write
+from .checkpoint import read_checkpoint
 
 VAE_FORMAT = "cmrl-vae/1"
 """``format`` of ``vae.pt`` (written by ``represent/training.py:train_vae``)."""
@@ -219,14 +220,7 @@ def atomic_save(obj: Any, path: str | Path) -> None:
 
 def load_vae(path: str | Path, device: torch.device | str = "cpu") -> tuple[VAE, dict[str, Any]]:
     """Rebuild a VAE from ``vae.pt``; returns ``(vae in eval mode, meta)``. Raises ``ValueError`` on another format."""
-    ckpt = torch.load(Path(path), map_location=device, weights_only=True)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != VAE_FORMAT:
-        raise ValueError(f"{path} is not a VAE checkpoint (format {VAE_FORMAT!r})")
-    if "content_sha256" in ckpt:
-        from .training import checkpoint_hash  # here: training imports this module
-
-        if checkpoint_hash(ckpt, "vae") != ckpt["content_sha256"]:
-            raise ValueError(f"{path}: content hash mismatch (weights or metadata modified); retrain or restore it")
+    ckpt = read_checkpoint(path, VAE_FORMAT, "vae", device)
     meta = ckpt["meta"]
     vae = VAE(meta["height_px"], meta["width_px"], meta["latent_dim"], channels=tuple(meta["channels"]))
     vae.load_state_dict(ckpt["state_dict"])
