@@ -1,4 +1,5 @@
-"""``cmrl train vae`` and ``cmrl train lstm``: the representation stages on a recorded dataset."""
+"""``cmrl train --variant V --out runs/NAME``: the five-stage pipeline; ``cmrl train vae|lstm``: one
+representation stage on a recorded dataset."""
 
 from __future__ import annotations
 
@@ -10,8 +11,24 @@ from .common import CommandError, build_config, config_options
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="train the representation (and, later, the policy)")
-    tsub = p.add_subparsers(dest="train_command", required=True, metavar="STAGE")
+    p = sub.add_parser(
+        "train", parents=[config_options()], help="train a variant end to end (or one representation stage)",
+        description="Run the paper's pipeline for one variant: initial policy (random frozen encoder), "
+                    "collect, represent (VAE, LSTM), final policy, export to policies/<variant>. Completed "
+                    "stages are skipped and PPO resumes from its last checkpoint, so an interrupted run "
+                    "continues when the same command is run again. Stages 1-3 are shared between variants "
+                    "(see --shared).")
+    p.add_argument("--variant", choices=("vanilla", "carl", "merl", "cmrl"), help="which policy to train")
+    p.add_argument("--out", help="run folder, e.g. runs/cmrl")
+    p.add_argument("--export", default=None, metavar="DIR", help="policy folder to write (default: policies/VARIANT)")
+    p.add_argument("--shared", default=None, metavar="DIR",
+                   help="folder of artifacts shared between variants (default: shared/ next to --out)")
+    p.add_argument("--from-stage", choices=("initial", "collect", "represent", "final", "export"), default=None,
+                   help="redo this stage and every later one")
+    p.add_argument("--seed", type=int, default=None, help="seed (default: the configuration's, 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
+    p.set_defaults(func=run_pipeline)
+    tsub = p.add_subparsers(dest="train_command", required=False, metavar="STAGE")
     v = tsub.add_parser("vae", parents=[config_options()], help="fit the VAE on a dataset",
                         description="Fit the VAE: raw depth in, the collision-aware image (--target ca, CaRL/CMRL) "
                                     "or the raw image itself (--target raw, VanillaRL/MeRL) reconstructed.")
@@ -28,6 +45,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--out", required=True, help="output folder, e.g. runs/NAME/lstm")
     m.add_argument("--seed", type=int, default=0, help="seed (use the VAE's to hold out the same episodes)")
     m.set_defaults(func=run_lstm)
+
+
+def run_pipeline(args: argparse.Namespace) -> int:
+    from cmrl_ti import runtime
+    from cmrl_ti.train.pipeline import Pipeline
+
+    if args.variant is None or args.out is None:
+        raise CommandError("cmrl train needs --variant and --out (or a stage: cmrl train vae|lstm ...)")
+    cfg = build_config(args, seed=args.seed)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
+    pipe = Pipeline(cfg, args.variant, args.out, export_dir=args.export, shared_dir=args.shared,
+                    device=rt.torch_device, progress=not args.no_progress)
+    run = pipe.run(from_stage=args.from_stage)
+    final = run["stages"]["final"]
+    print(json.dumps({"variant": args.variant, "out": args.out, "export": str(pipe.export_dir),
+                      "wall_s": {k: v["wall_s"] for k, v in run["stages"].items()},
+                      "final_success_mean": final.get("final_success_mean"),
+                      "final_success_std": final.get("final_success_std"),
+                      "mean_fps": final.get("mean_fps"),
+                      "iterations_to_0.77": final.get("iterations_to_0.77"),
+                      "iterations_to_0.90": final.get("iterations_to_0.90")}, indent=2, default=float))
+    return 0
 
 
 def _dataset_and_config(args: argparse.Namespace):

@@ -16,6 +16,8 @@ import types
 from dataclasses import dataclass, field
 from typing import Mapping
 
+from .train.settings import TrainConfig
+
 
 class ConfigError(ValueError):
     """A configuration key is unknown or its value is invalid; the message names the dotted key."""
@@ -398,9 +400,10 @@ class VAEConfig:
     """Adam learning rate (halved on plateau)."""
     batch_size: int = 64
     """Images per batch."""
-    max_epochs: int = 60
-    """Upper bound on epochs (early stopping usually ends sooner)."""
-    patience: int = 6
+    max_epochs: int = 20
+    """Upper bound on epochs (about 30 s each for 30 k frames at 64 x 64 on 2 CPU cores; the pipeline's
+    budget, early stopping may end sooner)."""
+    patience: int = 4
     """Epochs without held-out improvement before stopping."""
     val_fraction: float = 0.1
     """Held-out fraction (split by episode)."""
@@ -429,8 +432,8 @@ class MemoryConfig:
     """Adam learning rate."""
     batch_size: int = 32
     """Sequences per batch."""
-    max_epochs: int = 40
-    """Upper bound on epochs."""
+    max_epochs: int = 10
+    """Upper bound on epochs (about 40 s each on 2 CPU cores for the default dataset)."""
     patience: int = 5
     """Epochs without held-out improvement before stopping."""
 
@@ -476,6 +479,8 @@ class Config:
     """Episode limits."""
     represent: RepresentConfig = field(default_factory=RepresentConfig)
     """CA preprocessing, VAE and LSTM."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """PPO and the training pipeline's stages (``train/settings.py``)."""
     num_envs: int = 512
     """Parallel environments."""
     seed: int = 0

@@ -46,21 +46,31 @@ class Policy(Protocol):
     def __call__(self, depth_m: torch.Tensor, state: torch.Tensor) -> torch.Tensor: ...
 
 
-def _reactive(cfg: Config, device: torch.device, params: dict[str, Any]) -> Policy:
+def _reactive(cfg: Config, device: torch.device, params: dict[str, Any], folder: Path | None = None) -> Policy:
     from .baselines.reactive import ReactiveController
 
     return ReactiveController(cfg, **params)
 
 
-BUILTIN: dict[str, Callable[[Config, torch.device, dict[str, Any]], Policy]] = {
+def _actor(cfg: Config, device: torch.device, params: dict[str, Any], folder: Path | None = None) -> Policy:
+    from .train.export import load_actor_policy
+
+    return load_actor_policy(cfg, device, params, folder)
+
+
+Factory = Callable[[Config, torch.device, dict[str, Any], "Path | None"], Policy]
+
+BUILTIN: dict[str, Factory] = {
     "baseline/reactive": _reactive,
 }
 """Policies that need no folder."""
 
-KINDS: dict[str, Callable[[Config, torch.device, dict[str, Any]], Policy]] = {
+KINDS: dict[str, Factory] = {
     "reactive": _reactive,
+    "actor": _actor,
 }
-"""Folder kinds: ``manifest["kind"]`` -> factory(cfg, device, params)."""
+"""Folder kinds: ``manifest["kind"]`` -> factory(cfg, device, params, folder). ``actor`` is a trained
+encoder + actor (``train/export.py``)."""
 
 
 def sha256_file(path: str | Path) -> str:
@@ -135,7 +145,7 @@ def load_policy(spec: str, cfg: Config, device: torch.device | str = "cpu") -> P
     """Build the policy named ``spec`` (built-in name or folder) for the camera and limits of ``cfg``."""
     device = torch.device(device)
     if spec in BUILTIN:
-        policy = BUILTIN[spec](cfg, device, {})
+        policy = BUILTIN[spec](cfg, device, {}, None)
         policy.name = spec
         return policy
     manifest = read_manifest(spec)
@@ -144,6 +154,9 @@ def load_policy(spec: str, cfg: Config, device: torch.device | str = "cpu") -> P
     if kind not in KINDS:
         raise PolicyError(f"policy {spec}: kind {kind!r} is not supported by this version "
                           f"(supported: {', '.join(KINDS)})")
-    policy = KINDS[kind](cfg, device, dict(manifest.get("params", {})))
+    try:
+        policy = KINDS[kind](cfg, device, dict(manifest.get("params", {})), Path(spec))
+    except (ValueError, OSError, KeyError) as exc:
+        raise PolicyError(f"policy {spec} cannot be loaded: {exc}") from None
     policy.name = spec
     return policy

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from ..config import Config
-from ..policy import load_policy
+from ..policy import Policy, load_policy
 from ..sim.scene_batch import pack_scenes
 from ..sim.world import World
 from .flights import fly
@@ -28,14 +28,15 @@ def sample_flights(plan: FlightPlan, per_preset: int = 12) -> np.ndarray:
     return np.array(sorted(picks), np.int64)
 
 
-def evaluate(policies: Sequence[str], plan: FlightPlan, cfg: Config, device: torch.device | str = "cpu", *,
+def evaluate(policies: Sequence[str | tuple[str, Policy]], plan: FlightPlan, cfg: Config, device: torch.device | str = "cpu", *,
              batch_envs: int = 4096, samples_per_preset: int = 12,
              progress: Callable[[str, int], None] | None = None) -> tuple[list[dict], list[dict], dict[str, float]]:
     """Fly every flight of ``plan`` with every policy.
 
     Args:
-        policies: Policy names or folders (see :func:`cmrl_ti.policy.load_policy`); all are loaded (and so
-            validated) before anything flies.
+        policies: Policy names or folders (see :func:`cmrl_ti.policy.load_policy`), or ``(name, policy)``
+            pairs of already built policies (a policy being trained); all are loaded (and so validated) before
+            anything flies.
         plan: The flights.
         cfg: Configuration (camera, dynamics, episode limit).
         device: Torch device.
@@ -47,7 +48,7 @@ def evaluate(policies: Sequence[str], plan: FlightPlan, cfg: Config, device: tor
         rows (one per flight per policy), samples (trajectories for the figure), timing in seconds.
     """
     device = torch.device(device)
-    loaded = [(name, load_policy(name, cfg, device)) for name in policies]
+    loaded = [p if isinstance(p, tuple) else (p, load_policy(p, cfg, device)) for p in policies]
     pool = pack_scenes(plan.scenes, device)
     sampled = set(sample_flights(plan, samples_per_preset).tolist())
     rows: list[dict[str, Any]] = []

@@ -169,6 +169,11 @@ class FrozenEncoder:
                 ids = env_ids.to(self.device)
                 self._state = (self._state[0][:, ids], self._state[1][:, ids])
 
+    def fresh(self) -> FrozenEncoder:
+        """A second encoder on the same (frozen) weights with its own, empty per-environment state."""
+        return FrozenEncoder(self.vae, self.memory, variant=self.variant, max_range_m=self.max_range_m,
+                             horizon_steps=self.horizon_steps, device=self.device)
+
     def reset_all(self) -> None:
         """Forget all state; the next call sizes it to its batch."""
         self._state = None

@@ -59,6 +59,12 @@ class FlatDepthFeatures:
         return depth_m.reshape(depth_m.shape[0], -1) / self.max_range_m
 
 
+def assemble_observation(state: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+    """``[s_t, features]`` with non-finite values zeroed: the policy input everywhere (training, evaluation,
+    deployment). Shapes: (N, 14), (N, F) -> (N, 14 + F)."""
+    return torch.nan_to_num(torch.cat([state, features], dim=-1), nan=0.0, posinf=0.0, neginf=0.0)
+
+
 OUTCOMES = ("success", "collision", "exceed", "timeout", "diverged")
 
 
@@ -94,7 +100,7 @@ class CmrlVecEnv(VecEnv):
         depth = self.world.render()
         feats = self.features(depth, reset)
         state = navigation.observation(self.world, self.sim_cfg.reward)
-        obs = torch.nan_to_num(torch.cat([state, feats], dim=-1), nan=0.0, posinf=0.0, neginf=0.0)
+        obs = assemble_observation(state, feats)
         return TensorDict({"policy": obs, "critic": obs}, batch_size=[self.num_envs], device=self.device)
 
     def get_observations(self) -> TensorDict:

@@ -1,0 +1,1 @@
+"""Policy training: PPO on rsl-rl, the five-stage pipeline and export."""

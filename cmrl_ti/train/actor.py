@@ -1,0 +1,140 @@
+"""The learned controller: frozen encoder + actor MLP, as training, evaluation, the dashboard and deployment use it.
+
+:class:`Actor` is the deterministic part of rsl-rl's actor (observation normaliser + MLP, the Gaussian's mean)
+in a plain module with no rsl-rl dependency at inference. :class:`ActorPolicy` joins a
+:class:`~cmrl_ti.represent.encoder.FrozenEncoder` and an :class:`Actor` into the batched
+:class:`~cmrl_ti.policy.Policy` interface; its observation is built by
+:func:`cmrl_ti.task.vec_env.assemble_observation`, the function the training environment uses, so the two
+never drift apart.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..fileio import atomic_write_text
+from ..represent.checkpoint import content_hash
+from ..represent.encoder import FrozenEncoder
+from ..represent.vae import atomic_save
+from ..task.navigation import OBS_DIM
+from ..task.vec_env import assemble_observation
+
+ACTOR_FORMAT = "cmrl-actor/1"
+ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh}
+
+
+class Actor(nn.Module):
+    """``(obs - mean) / (std + eps)`` then an MLP; outputs the action mean (unclipped).
+
+    Args:
+        obs_dim: Observation size, 14 + F.
+        hidden_dims: Hidden layer sizes.
+        activation: ``relu``, ``elu`` or ``tanh``.
+        action_dim: 4 (a_x, a_y, a_z, yaw rate), normalised.
+        eps: The normaliser's epsilon (rsl-rl's ``EmpiricalNormalization`` uses 1e-2).
+    """
+
+    def __init__(self, obs_dim: int, hidden_dims: tuple[int, ...], activation: str = "relu", action_dim: int = 4,
+                 eps: float = 1e-2) -> None:
+        super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {activation!r}")
+        self.obs_dim, self.hidden_dims, self.activation = obs_dim, tuple(hidden_dims), activation
+        self.action_dim, self.eps = action_dim, eps
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+        layers: list[nn.Module] = []
+        d = obs_dim
+        for h in hidden_dims:
+            layers += [nn.Linear(d, h), ACTIVATIONS[activation]()]
+            d = h
+        layers.append(nn.Linear(d, action_dim))
+        self.mlp = nn.Sequential(*layers)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Shape: (N, obs_dim) -> (N, action_dim)."""
+        return self.mlp((obs - self.obs_mean) / (self.obs_std + self.eps))
+
+    @classmethod
+    def from_rsl_rl(cls, model: nn.Module) -> Actor:
+        """Copy the deterministic path of an rsl-rl ``MLPModel`` actor (normaliser statistics and weights)."""
+        linears = [m for m in model.mlp if isinstance(m, nn.Linear)]
+        acts = [m for m in model.mlp if not isinstance(m, nn.Linear)]
+        name = next((k for k, v in ACTIVATIONS.items() if acts and isinstance(acts[0], v)), "relu")
+        actor = cls(linears[0].in_features, tuple(m.out_features for m in linears[:-1]), name,
+                    linears[-1].out_features)
+        for dst, src in zip((m for m in actor.mlp if isinstance(m, nn.Linear)), linears):
+            dst.load_state_dict(src.state_dict())
+        norm = model.obs_normalizer
+        if hasattr(norm, "_mean"):
+            actor.obs_mean.copy_(norm._mean.reshape(-1))
+            actor.obs_std.copy_(norm._std.reshape(-1))
+            actor.eps = float(norm.eps)
+        return actor.to(linears[0].weight.device)
+
+    def config(self) -> dict[str, Any]:
+        """What ``actor.json`` records (without the hash)."""
+        return {"format": ACTOR_FORMAT, "obs_dim": self.obs_dim, "hidden_dims": list(self.hidden_dims),
+                "activation": self.activation, "action_dim": self.action_dim, "eps": self.eps}
+
+    def save(self, weights_path: str | Path, config_path: str | Path) -> None:
+        """Write the weights and ``actor.json`` (with a content hash over both)."""
+        weights = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        cfg = self.config()
+        cfg["content_sha256"] = content_hash(weights, cfg)
+        atomic_save(weights, weights_path)
+        atomic_write_text(config_path, json.dumps(cfg, indent=2, sort_keys=True) + "\n")
+
+    @classmethod
+    def load(cls, weights_path: str | Path, config_path: str | Path, device: torch.device | str = "cpu") -> Actor:
+        """Load a saved actor, checking its content hash."""
+        cfg = json.loads(Path(config_path).read_text())
+        if cfg.get("format") != ACTOR_FORMAT:
+            raise ValueError(f"{config_path}: \"format\" must be {ACTOR_FORMAT!r}, got {cfg.get('format')!r}")
+        weights = torch.load(weights_path, map_location="cpu", weights_only=True)
+        if content_hash(weights, cfg) != cfg.get("content_sha256"):
+            raise ValueError(f"{weights_path} fails its content hash check; re-export the policy")
+        actor = cls(cfg["obs_dim"], tuple(cfg["hidden_dims"]), cfg["activation"], cfg["action_dim"], cfg["eps"])
+        actor.load_state_dict(weights)
+        return actor.to(device).eval().requires_grad_(False)
+
+
+class ActorPolicy:
+    """Encoder + actor as a batched :class:`~cmrl_ti.policy.Policy` (actions clipped to [-1, 1]).
+
+    Args:
+        encoder: Frozen encoder; its per-environment state belongs to this policy (do not share it with a
+            training environment: use :meth:`FrozenEncoder.fresh` for a second one on the same weights).
+        actor: The actor; its input must be ``14 + encoder.feature_dim``.
+        name: Name shown in results.
+    """
+
+    def __init__(self, encoder: FrozenEncoder, actor: Actor, name: str = "actor") -> None:
+        if actor.obs_dim != OBS_DIM + encoder.feature_dim:
+            raise ValueError(f"actor takes {actor.obs_dim} inputs, the encoder gives {OBS_DIM} + "
+                             f"{encoder.feature_dim}")
+        self.encoder, self.actor, self.name = encoder, actor.eval(), name
+
+    def reset(self, mask: torch.Tensor) -> None:
+        """Zero the memory of the environments where ``mask`` (N,) is True (all True: forget everything)."""
+        if bool(mask.all()):
+            self.encoder.reset_all()
+        else:
+            self.encoder.reset(mask)
+
+    def select(self, env_ids: torch.Tensor) -> None:
+        """The batch shrank to ``env_ids``: keep only their memory."""
+        self.encoder.select(env_ids)
+
+    def __call__(self, depth_m: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Depth (N, H, W) metres and state (N, 14) -> actions (N, 4) in [-1, 1]."""
+        no_reset = torch.zeros(depth_m.shape[0], dtype=torch.bool, device=depth_m.device)
+        feats = self.encoder(depth_m, no_reset)
+        with torch.inference_mode():
+            obs = assemble_observation(state.to(feats.device), feats)
+            return self.actor(obs).clamp(-1.0, 1.0)

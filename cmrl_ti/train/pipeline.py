@@ -1,0 +1,332 @@
+"""The paper's training pipeline (Section 3) as five resumable stages.
+
+1. ``initial``: PPO with a randomly initialised, frozen VAE encoder + LSTM in the nominal scenes, until the
+   periodic evaluation reaches ``train.initial.stop_success`` (or its iteration budget);
+2. ``collect``: ``train.collect_episodes`` episodes flown by that policy, raw and CA depth (a representation
+   dataset, ``represent/dataset.py``);
+3. ``represent``: the VAE (CA target for CaRL / CMRL, raw for VanillaRL / MeRL), then the LSTM for MeRL / CMRL;
+4. ``final``: PPO from scratch on ``[s_t, features]`` of the frozen encoder;
+5. ``export``: the policy folder (``train/export.py``).
+
+Stages 1-3 produce artifacts that several variants share: they live under ``shared_dir`` (default
+``runs/shared``) in folders named by the stage and a hash of every setting they depend on (``initial-<hash>``,
+``dataset-<hash>``, ``vae-ca-<hash>``, ``lstm-ca-<hash>``, ...), so CaRL and CMRL train one CA VAE and all four
+variants fly one dataset, and a changed setting never reuses a stale artifact. A file lock serialises
+variants that run side by side. A stage is complete when its folder holds ``stage.json``; running the same
+command again skips complete stages and resumes the PPO stages from their last checkpoint.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import torch
+
+from ..config import Config
+from ..config_io import save_yaml, to_dict
+from ..fileio import atomic_write_text
+from ..represent.encoder import VARIANTS, FrozenEncoder
+from .actor import Actor, ActorPolicy
+
+STAGES = ("initial", "collect", "represent", "final", "export")
+TRAINED_VARIANTS = ("vanilla", "carl", "merl", "cmrl")
+STAGE_FILE = "stage.json"
+
+
+def _hash(*parts: Any) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def stage_keys(cfg: Config) -> dict[str, str]:
+    """Folder names of the shared artifacts: stage name + a hash of what the stage depends on."""
+    d = to_dict(cfg)
+    world = {k: d[k] for k in ("scene", "arena", "camera", "airframe", "dynamics", "reward", "episode")}
+    initial = _hash("initial", world, d["train"]["ppo"], d["train"]["initial"], d["num_envs"], d["seed"],
+                    d["represent"]["vae"]["latent_dim"], d["represent"]["memory"]["hidden_dim"])
+    dataset = _hash("dataset", initial, d["train"]["collect_episodes"], d["train"]["collect_envs"],
+                    d["represent"]["ca"])
+    keys = {"initial": f"initial-{initial}", "dataset": f"dataset-{dataset}"}
+    for target in ("ca", "raw"):
+        vae = _hash("vae", target, dataset, d["represent"]["vae"])
+        keys[f"vae-{target}"] = f"vae-{target}-{vae}"
+        keys[f"lstm-{target}"] = f"lstm-{target}-{_hash('lstm', vae, d['represent']['memory'])}"
+    return keys
+
+
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """Hold an exclusive file lock on ``path`` (created) while the block runs."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def read_stage(folder: Path) -> dict[str, Any] | None:
+    """The ``stage.json`` of a complete stage folder, else None."""
+    p = folder / STAGE_FILE
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def _finish(folder: Path, info: dict[str, Any]) -> dict[str, Any]:
+    atomic_write_text(folder / STAGE_FILE, json.dumps(info, indent=2, sort_keys=True, default=float) + "\n")
+    return info
+
+
+class Pipeline:
+    """One variant's run of the five stages.
+
+    Args:
+        cfg: Configuration (camera profile, PPO, stage budgets, seed).
+        variant: ``vanilla``, ``carl``, ``merl`` or ``cmrl``.
+        out_dir: The run folder (``runs/NAME``): final-stage checkpoints, ``curve.csv``, ``run.json``.
+        export_dir: Where the policy folder goes (default ``policies/<variant>``).
+        shared_dir: Shared artifacts (default: ``shared`` next to ``out_dir``).
+        device: Torch device (the runtime's).
+        progress: Show rich progress bars.
+        log: Called with one line per stage event.
+    """
+
+    def __init__(self, cfg: Config, variant: str, out_dir: str | Path, *, export_dir: str | Path | None = None,
+                 shared_dir: str | Path | None = None, device: torch.device | str = "cpu", progress: bool = True,
+                 log: Callable[[str], None] = print) -> None:
+        if variant not in TRAINED_VARIANTS:
+            raise ValueError(f"--variant must be one of {', '.join(TRAINED_VARIANTS)}, got {variant!r}")
+        self.cfg, self.variant, self.device = cfg, variant, torch.device(device)
+        self.out_dir = Path(out_dir)
+        self.export_dir = Path(export_dir) if export_dir is not None else Path("policies") / variant
+        self.shared_dir = Path(shared_dir) if shared_dir is not None else self.out_dir.parent / "shared"
+        self.keys = stage_keys(cfg)
+        self.target, self.uses_memory = VARIANTS[variant]
+        self.progress, self.log = progress, log
+        self._pool = None
+        self._eval_plan = None
+
+    # ------------------------------------------------------------------------------------------------------------------
+    def shared(self, name: str) -> Path:
+        """Folder of a shared artifact (``initial``, ``dataset``, ``vae-ca``, ``lstm-raw``, ...)."""
+        return self.shared_dir / self.keys[name]
+
+    @property
+    def run_file(self) -> Path:
+        return self.out_dir / "run.json"
+
+    def _check_run_folder(self) -> dict[str, Any]:
+        """Refuse to resume a run folder made with another variant or configuration."""
+        cfg_hash = _hash(to_dict(self.cfg))
+        if self.run_file.is_file():
+            run = json.loads(self.run_file.read_text())
+            if run["variant"] != self.variant or run["config_hash"] != cfg_hash:
+                raise ValueError(f"{self.out_dir} holds a run of variant {run['variant']!r} with another "
+                                 f"configuration; pass a new --out, or the same options as that run")
+            return run
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        save_yaml(self.cfg, self.out_dir / "config.yaml")
+        run = {"variant": self.variant, "config_hash": cfg_hash, "stages": {}}
+        atomic_write_text(self.run_file, json.dumps(run, indent=2) + "\n")
+        return run
+
+    def _record(self, run: dict[str, Any], stage: str, info: dict[str, Any]) -> None:
+        run["stages"][stage] = info
+        atomic_write_text(self.run_file, json.dumps(run, indent=2, sort_keys=True, default=float) + "\n")
+
+    def pool(self):
+        """The training scene pool (nominal preset unless configured otherwise), packed on the device."""
+        if self._pool is None:
+            from ..sim.scene import generate_pool
+            from ..sim.scene_batch import pack_scenes
+
+            self._pool = pack_scenes(generate_pool(self.cfg, self.cfg.scene.pool_size, self.cfg.seed), self.device)
+        return self._pool
+
+    def eval_plan(self):
+        """The periodic evaluation's flights: the ``training`` protocol on layouts of their own seed."""
+        if self._eval_plan is None:
+            from ..evaluate.protocol import build_plan, make_protocol
+
+            spec = make_protocol("training", seed=self.cfg.seed + self.cfg.train.eval_seed)
+            self._eval_plan = build_plan(spec, self.cfg, workers=1)
+        return self._eval_plan
+
+    # ------------------------------------------------------------------------------------------------------------------
+    def run(self, from_stage: str | None = None) -> dict[str, Any]:
+        """Run every stage not yet complete (``from_stage``: redo that stage and the ones after it)."""
+        if from_stage is not None and from_stage not in STAGES:
+            raise ValueError(f"--from-stage must be one of {', '.join(STAGES)}, got {from_stage!r}")
+        run = self._check_run_folder()
+        redo = set(STAGES[STAGES.index(from_stage):]) if from_stage else set()
+        for stage in STAGES:
+            t0 = time.perf_counter()
+            info = getattr(self, f"_stage_{stage}")(stage in redo)
+            info.setdefault("wall_s", time.perf_counter() - t0)
+            self._record(run, stage, info)
+        return run
+
+    def _ppo(self, stage_cfg, encoder: FrozenEncoder, folder: Path, label: str) -> dict[str, Any]:
+        from .ppo import PPOTrainer
+
+        trainer = PPOTrainer(self.cfg, stage_cfg, self.pool(), encoder, folder, device=self.device,
+                             seed=self.cfg.seed, eval_plan=self.eval_plan())
+        if trainer.iteration:
+            self.log(f"{label}: resuming from iteration {trainer.iteration}")
+        with _progress(self.progress) as bar:
+            task = bar.add_task(label, total=stage_cfg.max_iterations, completed=trainer.iteration, info="")
+
+            def show(i) -> None:
+                ts = "-" if i.train_success is None else f"{i.train_success:.2f}"
+                es = "-" if i.eval_success is None else f"{i.eval_success:.2f}"
+                bar.update(task, completed=i.iteration, info=f"train success {ts}  eval {es}  {i.fps:,.0f} steps/s")
+
+            summary = trainer.run(show)
+        return {**summary, "actor": trainer.actor()}
+
+    # ------------------------------------------------------------------------------------------------------------------
+    def _stage_initial(self, redo: bool) -> dict[str, Any]:
+        folder = self.shared("initial")
+        with _locked(self.shared_dir / f"{folder.name}.lock"):
+            if redo and folder.exists():
+                shutil.rmtree(folder)
+            if (done := read_stage(folder)) is not None:
+                return {**done, "skipped": True}
+            cam, mem = self.cfg.camera, self.cfg.represent
+            encoder = FrozenEncoder.random(cam.height_px, cam.width_px, cam.max_range_m, seed=self.cfg.seed,
+                                           latent_dim=mem.vae.latent_dim, hidden_dim=mem.memory.hidden_dim,
+                                           device=self.device)
+            t0 = time.perf_counter()
+            summary = self._ppo(self.cfg.train.initial, encoder, folder / "ppo", "stage 1/5 initial policy")
+            actor = summary.pop("actor")
+            encoder.save(folder / "encoder")
+            actor.save(folder / "actor.pt", folder / "actor.json")
+            self.log(f"initial policy: {summary['iterations']} iterations, eval success "
+                     f"{summary['final_success_mean']:.2f} ({summary['wall_s'] / 60:.1f} min)")
+            return _finish(folder, {**summary, "folder": str(folder), "session_wall_s": time.perf_counter() - t0})
+
+    def initial_policy(self) -> ActorPolicy:
+        """The stage-1 policy (random frozen encoder + its actor)."""
+        folder = self.shared("initial")
+        enc = FrozenEncoder.load(folder / "encoder", camera=self.cfg.camera, device=self.device)
+        return ActorPolicy(enc, Actor.load(folder / "actor.pt", folder / "actor.json", self.device), "initial")
+
+    def _stage_collect(self, redo: bool) -> dict[str, Any]:
+        from ..policy import camera_signature
+        from ..represent.collision_aware import CollisionAwareProcessor
+        from ..represent.dataset import DatasetWriter, collect
+        from ..sim.world import World
+
+        folder = self.shared("dataset")
+        with _locked(self.shared_dir / f"{folder.name}.lock"):
+            if redo and folder.exists():
+                shutil.rmtree(folder)
+            if (done := read_stage(folder)) is not None:
+                return {**done, "skipped": True}
+            if folder.exists():  # an interrupted recording: start it again
+                shutil.rmtree(folder)
+            t0 = time.perf_counter()
+            cfg, tc = self.cfg, self.cfg.train
+            world = World(cfg, self.pool(), num_envs=min(tc.collect_envs, tc.collect_episodes), device=self.device,
+                          seed=cfg.seed + 1)
+            ca = CollisionAwareProcessor(cfg.camera, cfg.represent.ca, self.device)
+            writer = DatasetWriter(folder / "data", manifest_extra={
+                "camera": camera_signature(cfg.camera), "config": to_dict(cfg), "policy": "initial",
+                "collect": {"envs": world.num_envs, "seed": cfg.seed, "preset": cfg.scene.preset}})
+            with _progress(self.progress) as bar:
+                task = bar.add_task("stage 2/5 collect", total=tc.collect_episodes, info="episodes")
+                manifest = collect(world, self.initial_policy(), ca, episodes=tc.collect_episodes, writer=writer,
+                                   progress=lambda k: bar.advance(task, k))
+            self.log(f"dataset: {manifest['episodes']} episodes, {manifest['frames']} frames")
+            return _finish(folder, {"episodes": manifest["episodes"], "frames": manifest["frames"],
+                                    "folder": str(folder), "wall_s": time.perf_counter() - t0})
+
+    def _stage_represent(self, redo: bool) -> dict[str, Any]:
+        from ..represent.dataset import load_dataset
+        from ..represent.training import train_memory, train_vae
+
+        info: dict[str, Any] = {"wall_s": 0.0}
+        cfg = self.cfg
+        ds = None
+        names = [f"vae-{self.target}"] + ([f"lstm-{self.target}"] if self.uses_memory else [])
+        for name in names:
+            folder = self.shared(name)
+            with _locked(self.shared_dir / f"{folder.name}.lock"):
+                if redo and folder.exists():
+                    shutil.rmtree(folder)
+                if (done := read_stage(folder)) is not None:
+                    info[name] = {**done, "skipped": True}
+                    continue
+                if ds is None:
+                    ds = load_dataset(self.shared("dataset") / "data")
+                max_range = float(ds.manifest["camera"]["max_range_m"])
+                target = ds.ca_m if self.target == "ca" else ds.raw_m
+                t0 = time.perf_counter()
+                if name.startswith("vae"):
+                    metrics = train_vae(ds.raw_m, target, ds.episode, max_range, cfg.represent.vae, folder,
+                                        device=self.device, seed=cfg.seed, progress=self.progress,
+                                        meta_extra={"target": self.target, "seed": cfg.seed,
+                                                    "camera_profile": cfg.camera.profile})
+                else:
+                    metrics = train_memory(ds.raw_m, target, ds.episode, ds.step, self.shared(names[0]) / "vae.pt",
+                                           max_range, cfg.represent.memory, folder, device=self.device,
+                                           seed=cfg.seed, progress=self.progress,
+                                           val_fraction=cfg.represent.vae.val_fraction)
+                metrics["wall_s"] = time.perf_counter() - t0
+                self.log(f"{name}: held-out loss {metrics['best_val_loss']:.2f} after {metrics['epochs']} epochs "
+                         f"({metrics['wall_s'] / 60:.1f} min)")
+                info[name] = _finish(folder, metrics)
+            info["wall_s"] += 0.0 if info[name].get("skipped") else info[name]["wall_s"]
+        self.encoder().save(self.out_dir / "encoder")
+        return info
+
+    def encoder(self) -> FrozenEncoder:
+        """The variant's frozen encoder, from the shared VAE (and LSTM) checkpoints."""
+        vae = self.shared(f"vae-{self.target}") / "vae.pt"
+        mem = self.shared(f"lstm-{self.target}") / "memory.pt" if self.uses_memory else None
+        return FrozenEncoder.from_checkpoints(vae, mem, variant=self.variant, device=self.device)
+
+    def _stage_final(self, redo: bool) -> dict[str, Any]:
+        folder = self.out_dir / "final"
+        if redo and folder.exists():
+            shutil.rmtree(folder)
+        if (done := read_stage(folder)) is not None:
+            return {**done, "skipped": True}
+        encoder = FrozenEncoder.load(self.out_dir / "encoder", camera=self.cfg.camera, variant=self.variant,
+                                     device=self.device)
+        summary = self._ppo(self.cfg.train.final, encoder, folder, f"stage 4/5 final policy ({self.variant})")
+        actor = summary.pop("actor")
+        actor.save(folder / "actor.pt", folder / "actor.json")
+        shutil.copyfile(folder / "curve.csv", self.out_dir / "curve.csv")
+        self.log(f"final policy: {summary['iterations']} iterations, eval success {summary['final_success_mean']:.2f}"
+                 f" ({summary['wall_s'] / 60:.1f} min)")
+        return _finish(folder, summary)
+
+    def _stage_export(self, redo: bool) -> dict[str, Any]:
+        from .export import export_policy
+
+        t0 = time.perf_counter()
+        run = json.loads(self.run_file.read_text())
+        folder = self.out_dir / "final"
+        encoder = FrozenEncoder.load(self.out_dir / "encoder", camera=self.cfg.camera, variant=self.variant)
+        actor = Actor.load(folder / "actor.pt", folder / "actor.json")
+        timings = {s: float(run["stages"][s]["wall_s"]) for s in STAGES if s in run["stages"]}
+        report = export_policy(self.export_dir, encoder, actor, self.cfg, variant=self.variant,
+                               curve=self.out_dir / "curve.csv", stage_wall_s=timings,
+                               summary={k: v for k, v in run["stages"]["final"].items() if k != "skipped"})
+        self.log(f"exported {self.export_dir} (ONNX max |torch - onnx| = {report['onnx_max_abs_diff']:.2e})")
+        return {**report, "wall_s": time.perf_counter() - t0}
+
+
+def _progress(enabled: bool):
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                               TimeRemainingColumn)
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[info]}"), disable=not enabled)

@@ -1,0 +1,264 @@
+"""One PPO stage on rsl-rl 5.x: rollouts, updates, periodic evaluation, atomic checkpoints, resume.
+
+:class:`PPOTrainer` builds rsl-rl's ``OnPolicyRunner`` (which constructs PPO, the actor / critic models,
+the rollout storage, multi-GPU set-up and the TensorBoard logger) and drives its iterations itself, so that
+between iterations it can
+
+- evaluate the current actor with the evaluation module (the ``training`` protocol: 6 repetitions x 20
+  flights in nominal layouts no training episode uses) and append the result to ``curve.csv``;
+- write a checkpoint (``checkpoint.pt``: PPO state, iteration, curve, RNG states) with temp-file + rename, so
+  killing the process at any moment leaves the last complete checkpoint;
+- stop early once the evaluated success rate reaches the stage's ``stop_success``.
+
+Constructing a trainer over a folder that holds a checkpoint resumes from it. TensorBoard gets rsl-rl's own
+scalars (losses, ``Perf/total_fps``, ``Episode/*_rate`` from the environment) plus ``Eval/success_*``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from ..config import Config
+from ..fileio import atomic_write_text
+from ..represent.encoder import FrozenEncoder
+from ..represent.vae import atomic_save
+from ..sim.scene_batch import SceneBatch
+from ..task.vec_env import CmrlVecEnv
+from .actor import Actor, ActorPolicy
+from .settings import PolicyStageConfig
+
+CHECKPOINT = "checkpoint.pt"
+CURVE = "curve.csv"
+CURVE_COLUMNS = ("iteration", "env_steps", "wall_s", "success_mean", "success_std", "collision_rate",
+                 "timeout_rate", "train_success_rate")
+"""Columns of curve.csv: iteration (completed PPO iterations), environment steps so far, training wall-clock
+seconds so far, evaluated success rate (mean and std over the 6 repetitions), pooled collision and timeout
+rates of the evaluation, and the success rate of the training episodes that ended in the last iteration."""
+
+
+@dataclass
+class IterationInfo:
+    """What the progress display shows after each iteration."""
+
+    iteration: int
+    total: int
+    fps: float
+    train_success: float | None
+    eval_success: float | None
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python, NumPy and torch (CPU and CUDA)."""
+    random.seed(seed)
+    np.random.seed(seed % 2 ** 32)
+    torch.manual_seed(seed)
+
+
+def _rng_state() -> dict[str, Any]:
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+
+
+def write_curve(rows: list[dict[str, Any]], path: str | Path) -> None:
+    """Write curve rows (:data:`CURVE_COLUMNS`) to ``path`` atomically."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CURVE_COLUMNS, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else (f"{r[k]:.6g}" if isinstance(r[k], float) else r[k]))
+                    for k in CURVE_COLUMNS})
+    atomic_write_text(path, buf.getvalue())
+
+
+def read_curve(path: str | Path) -> list[dict[str, float]]:
+    """Rows of a curve.csv as floats (empty cells -> NaN)."""
+    with open(path, newline="") as f:
+        return [{k: float(v) if v != "" else float("nan") for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+class PPOTrainer:
+    """PPO on ``[s_t, encoder features]`` in the environments of ``scenes``.
+
+    Args:
+        cfg: Configuration (``cfg.train.ppo`` for PPO, ``cfg.num_envs`` environments).
+        stage: Iterations, evaluation and checkpoint intervals, early stop.
+        scenes: Training scene pool.
+        encoder: Frozen encoder (its weights are shared with the evaluation policy, its state is not).
+        out_dir: Stage folder: ``checkpoint.pt``, ``curve.csv``, ``tb/``.
+        device: Torch device.
+        seed: Seed of network initialisation, sampling and environment randomisation.
+        eval_plan: Flights of the periodic evaluation (``None``: no evaluation).
+        num_envs: Override of ``cfg.num_envs`` (rank-local count under torchrun).
+    """
+
+    def __init__(self, cfg: Config, stage: PolicyStageConfig, scenes: SceneBatch, encoder: FrozenEncoder,
+                 out_dir: str | Path, *, device: torch.device | str = "cpu", seed: int = 0,
+                 eval_plan=None, num_envs: int | None = None) -> None:
+        from rsl_rl.runners import OnPolicyRunner
+
+        self.cfg, self.stage, self.device = cfg, stage, torch.device(device)
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.eval_plan = eval_plan
+        seed_everything(seed)
+        self.encoder = encoder
+        self.env = CmrlVecEnv(cfg, scenes, device=self.device, features=encoder, num_envs=num_envs)
+        self.env.world.generator.manual_seed(seed)
+        with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model summaries
+            self.runner = OnPolicyRunner(self.env, cfg.train.ppo.runner_cfg(), log_dir=str(self.out_dir / "tb"),
+                                         device=str(self.device))
+        self.iteration = 0
+        """Completed iterations."""
+        self.curve: list[dict[str, Any]] = []
+        self.wall_s = 0.0
+        """Training wall-clock so far (all sessions), evaluations included."""
+        self.fps: list[float] = []
+        """rsl-rl's steps/s of each iteration of this session (collection + update, no evaluation)."""
+        self.stopped = False
+        self._load()
+
+    # ------------------------------------------------------------------------------------------------------------------
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out_dir / CHECKPOINT
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.cfg.train.ppo.num_steps_per_env * self.env.num_envs * self.runner.gpu_world_size
+
+    def _load(self) -> None:
+        if not self.checkpoint_path.is_file():
+            return
+        ckpt = torch.load(self.checkpoint_path, map_location=self.device, weights_only=False)
+        self.runner.alg.load(ckpt["ppo"], None, True)
+        self.iteration, self.curve, self.wall_s = ckpt["iteration"], ckpt["curve"], ckpt["wall_s"]
+        self.stopped = ckpt.get("stopped", False)
+        _set_rng_state(ckpt["rng"])
+        self.env.world.generator.set_state(ckpt["world_rng"])
+
+    def save(self) -> None:
+        """Write ``checkpoint.pt`` (atomically) and ``curve.csv``."""
+        if self.runner.gpu_global_rank != 0:
+            return
+        atomic_save({"ppo": self.runner.alg.save(), "iteration": self.iteration, "curve": self.curve,
+                     "wall_s": self.wall_s, "stopped": self.stopped, "rng": _rng_state(),
+                     "world_rng": self.env.world.generator.get_state()}, self.checkpoint_path)
+        write_curve(self.curve, self.out_dir / CURVE)
+
+    # ------------------------------------------------------------------------------------------------------------------
+    def actor(self) -> Actor:
+        """The current deterministic actor (a copy)."""
+        return Actor.from_rsl_rl(self.runner.alg.get_policy()).eval()
+
+    def policy(self, name: str = "training") -> ActorPolicy:
+        """The current actor with a fresh encoder state, as evaluation flies it."""
+        return ActorPolicy(self.encoder.fresh(), self.actor(), name=name)
+
+    def evaluate(self) -> dict[str, Any]:
+        """Fly the evaluation plan with the current actor: success mean / std over repetitions and rates."""
+        from ..evaluate.metrics import aggregate
+        from ..evaluate.runner import evaluate
+
+        plan = self.eval_plan
+        rows, _, _ = evaluate([("training", self.policy())], plan, self.cfg, self.device, samples_per_preset=0)
+        preset = plan.spec.presets[0]
+        agg = aggregate(rows, plan.spec.radii_m[preset], plan.spec.repetitions)
+        return {"success_mean": agg["success_rate"]["mean"], "success_std": agg["success_rate"]["std"],
+                "collision_rate": agg["collision_rate"], "timeout_rate": agg["timeout_rate"]}
+
+    def _curve_point(self, train_success: float | None) -> dict[str, Any]:
+        row = {"iteration": self.iteration, "env_steps": self.iteration * self.steps_per_iteration,
+               "wall_s": self.wall_s, "train_success_rate": train_success, **self.evaluate()}
+        self.curve.append(row)
+        writer = self.runner.logger.writer
+        if writer is not None:
+            writer.add_scalar("Eval/success_mean", row["success_mean"], self.iteration)
+            writer.add_scalar("Eval/success_std", row["success_std"], self.iteration)
+            writer.add_scalar("Eval/collision_rate", row["collision_rate"], self.iteration)
+        return row
+
+    # ------------------------------------------------------------------------------------------------------------------
+    def run(self, on_iteration: Callable[[IterationInfo], None] | None = None) -> dict[str, Any]:
+        """Train until ``stage.max_iterations`` (or the early stop); returns a summary.
+
+        Resumed runs continue from the checkpoint's iteration; a finished run returns at once.
+        """
+        runner, alg, env, stage = self.runner, self.runner.alg, self.env, self.stage
+        total = stage.max_iterations
+        evaluating = self.eval_plan is not None and runner.gpu_global_rank == 0
+        runner.logger.init_logging_writer()
+        obs = env.get_observations().to(self.device)
+        alg.train_mode()
+        if runner.is_distributed:
+            alg.broadcast_parameters()
+        if evaluating and not self.curve:
+            t0 = time.perf_counter()
+            self._curve_point(None)
+            self.wall_s += time.perf_counter() - t0
+        last_eval = self.curve[-1]["success_mean"] if self.curve else None
+        while self.iteration < total and not self.stopped:
+            t0 = time.perf_counter()
+            before = dict(env.outcome_counts)
+            with torch.inference_mode():
+                for _ in range(runner.cfg["num_steps_per_env"]):
+                    actions = alg.act(obs)
+                    obs, rewards, dones, extras = env.step(actions.to(env.device))
+                    obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
+                    alg.process_env_step(obs, rewards, dones, extras)
+                    runner.logger.process_env_step(rewards, dones, extras, None)
+                t1 = time.perf_counter()
+                alg.compute_returns(obs)
+            loss = alg.update()
+            t2 = time.perf_counter()
+            with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl's per-iteration console block
+                runner.logger.log(it=self.iteration, start_it=0, total_it=total, collect_time=t1 - t0,
+                                  learn_time=t2 - t1, loss_dict=loss, learning_rate=alg.learning_rate,
+                                  action_std=alg.get_policy().output_std, rnd_weight=None)
+            self.fps.append(self.steps_per_iteration / (t2 - t0))
+            self.iteration += 1
+            runner.current_learning_iteration = self.iteration
+            ended = {k: env.outcome_counts[k] - before[k] for k in before}
+            n_ended = sum(ended.values())
+            train_success = ended["success"] / n_ended if n_ended else None
+            last = self.iteration >= total
+            if evaluating and (self.iteration % stage.eval_every == 0 or last):
+                last_eval = self._curve_point(train_success)["success_mean"]
+                if stage.stop_success is not None and last_eval >= stage.stop_success:
+                    self.stopped = True
+            self.wall_s += time.perf_counter() - t0
+            if self.stopped or last or self.iteration % stage.checkpoint_every == 0 or (
+                    evaluating and self.iteration % stage.eval_every == 0):
+                self.save()
+            if on_iteration is not None:
+                on_iteration(IterationInfo(self.iteration, total, self.fps[-1], train_success, last_eval))
+        self.save()
+        if runner.logger.writer is not None:
+            runner.logger.writer.flush()
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        """Iterations, steps, wall-clock, mean fps of this session, the last evaluation and the thresholds."""
+        def first_reaching(x: float) -> int | None:
+            return next((int(r["iteration"]) for r in self.curve if r["success_mean"] >= x), None)
+
+        return {"iterations": self.iteration, "env_steps": self.iteration * self.steps_per_iteration,
+                "wall_s": self.wall_s, "mean_fps": float(np.mean(self.fps)) if self.fps else None,
+                "final_success_mean": self.curve[-1]["success_mean"] if self.curve else None,
+                "final_success_std": self.curve[-1]["success_std"] if self.curve else None,
+                "iterations_to_0.77": first_reaching(0.77), "iterations_to_0.90": first_reaching(0.90),
+                "stopped_early": self.stopped and self.iteration < self.stage.max_iterations}

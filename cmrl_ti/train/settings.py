@@ -1,0 +1,136 @@
+"""Training hyperparameters: PPO (rsl-rl 5.x) and the pipeline's stages, in one place.
+
+The authors' release (``shared/reference/official-code.md``) trains with 4 environments x 1000 steps per
+iteration for 2000 iterations. This project trains hundreds of environments in parallel on a 2-core CPU, so
+several values depart from the release; each departure is marked ``Release: ...`` in the field's docstring
+with the reason. Every field can be overridden with ``--set train.ppo.NAME=VALUE``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+
+
+def _check(ok: bool, key: str, message: str) -> None:
+    if not ok:
+        from ..config import ConfigError  # here: config.py imports this module
+
+        raise ConfigError(f"{key}: {message}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PPOConfig:
+    """PPO and the actor / critic networks."""
+
+    actor_hidden_dims: tuple[int, ...] = (256, 256)
+    """Actor MLP (release: 256-256)."""
+    critic_hidden_dims: tuple[int, ...] = (512, 512)
+    """Critic MLP (release: 512-512)."""
+    activation: str = "relu"
+    """Hidden activation (release: ReLU)."""
+    init_std: float = math.exp(-0.5)
+    """Initial action standard deviation (release: log-std -0.5)."""
+    obs_normalization: bool = True
+    """Running mean / std normalisation of the observations inside actor and critic. Release: none; the state
+    mixes a log distance, metres, m/s and radians, and the LSTM features have their own scale."""
+    num_steps_per_env: int = 24
+    """Rollout length per iteration. Release: 1000 steps x 4 environments; here 24 steps x ``num_envs``
+    (512 by default, 12,288 samples), the usual setting for massively parallel simulation."""
+    num_learning_epochs: int = 5
+    """Passes over each rollout. Release: 10; 5 halves the update cost on a CPU with the much larger batch."""
+    num_mini_batches: int = 4
+    """Minibatches per epoch (3,072 samples each at the defaults)."""
+    clip_param: float = 0.2
+    """PPO clip (release: 0.2)."""
+    gamma: float = 0.99
+    """Discount (release: 0.99)."""
+    lam: float = 0.95
+    """GAE lambda (release: 0.95)."""
+    value_loss_coef: float = 1.0
+    """Value loss weight (rsl-rl's default)."""
+    entropy_coef: float = 0.005
+    """Entropy bonus (rsl-rl's default is 0.01; the release's action noise is already small)."""
+    learning_rate: float = 3e-4
+    """Adam learning rate at the start. Release: 1e-4 with linear decay; with the KL-adaptive schedule below
+    the rate follows the policy's step size instead."""
+    schedule: str = "adaptive"
+    """``adaptive`` (rate scaled to keep the KL near ``desired_kl``) or ``fixed``. Release: linear decay."""
+    desired_kl: float = 0.01
+    """Target KL of the adaptive schedule."""
+    max_grad_norm: float = 0.5
+    """Gradient clip (release: 0.5)."""
+
+    def __post_init__(self) -> None:
+        _check(self.num_steps_per_env >= 1, "num_steps_per_env", "must be >= 1")
+        _check(self.num_learning_epochs >= 1, "num_learning_epochs", "must be >= 1")
+        _check(self.num_mini_batches >= 1, "num_mini_batches", "must be >= 1")
+        _check(self.init_std > 0, "init_std", "must be positive")
+        _check(self.learning_rate > 0, "learning_rate", "must be positive")
+        _check(self.schedule in ("adaptive", "fixed"), "schedule", f"must be adaptive or fixed, got {self.schedule!r}")
+        _check(all(d >= 1 for d in self.actor_hidden_dims + self.critic_hidden_dims), "actor_hidden_dims",
+               "hidden sizes must be >= 1")
+
+    def runner_cfg(self) -> dict:
+        """The rsl-rl 5.x ``train_cfg`` dict (actor / critic / algorithm blocks, ``obs_groups``)."""
+        return {
+            "num_steps_per_env": self.num_steps_per_env,
+            "save_interval": 10 ** 9,  # checkpoints are written by the trainer, atomically
+            "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
+            "logger": "tensorboard",
+            "actor": {"class_name": "MLPModel", "hidden_dims": list(self.actor_hidden_dims),
+                      "activation": self.activation, "obs_normalization": self.obs_normalization,
+                      "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": self.init_std}},
+            "critic": {"class_name": "MLPModel", "hidden_dims": list(self.critic_hidden_dims),
+                       "activation": self.activation, "obs_normalization": self.obs_normalization},
+            "algorithm": {"class_name": "PPO", "num_learning_epochs": self.num_learning_epochs,
+                          "num_mini_batches": self.num_mini_batches, "clip_param": self.clip_param,
+                          "gamma": self.gamma, "lam": self.lam, "value_loss_coef": self.value_loss_coef,
+                          "entropy_coef": self.entropy_coef, "learning_rate": self.learning_rate,
+                          "max_grad_norm": self.max_grad_norm, "schedule": self.schedule,
+                          "desired_kl": self.desired_kl},
+        }
+
+
+@dataclass(frozen=True, kw_only=True)
+class PolicyStageConfig:
+    """One PPO stage (initial or final policy)."""
+
+    max_iterations: int
+    """Iterations to run (the stage may stop earlier, see ``stop_success``)."""
+    stop_success: float | None = None
+    """Stop once the periodic evaluation's mean success rate reaches this (None: run all iterations)."""
+    eval_every: int = 25
+    """Iterations between evaluations with the ``training`` protocol (paper Section 5.3: 6 x 20 flights)."""
+    checkpoint_every: int = 10
+    """Iterations between (atomic) checkpoints."""
+
+    def __post_init__(self) -> None:
+        _check(self.max_iterations >= 1, "max_iterations", "must be >= 1")
+        _check(self.eval_every >= 1, "eval_every", "must be >= 1")
+        _check(self.checkpoint_every >= 1, "checkpoint_every", "must be >= 1")
+        _check(self.stop_success is None or 0 < self.stop_success <= 1, "stop_success", "must be in (0, 1]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """The five-stage pipeline (``cmrl train --variant``)."""
+
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """PPO, shared by both policy stages."""
+    initial: PolicyStageConfig = field(
+        default_factory=lambda: PolicyStageConfig(max_iterations=150, stop_success=0.8))
+    """Stage 1, random frozen encoder: until it reaches the goal reliably in the nominal (sparse) scenes."""
+    collect_episodes: int = 200
+    """Stage 2: episodes recorded with the initial policy (about 10-30 k frames)."""
+    collect_envs: int = 64
+    """Stage 2: environments flown in parallel while recording."""
+    final: PolicyStageConfig = field(default_factory=lambda: PolicyStageConfig(max_iterations=200))
+    """Stage 4, trained frozen encoder, PPO from scratch."""
+    eval_seed: int = 10_000
+    """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
+
+    def __post_init__(self) -> None:
+        _check(self.collect_episodes >= 2, "collect_episodes", "must be >= 2 (one is held out)")
+        _check(self.collect_envs >= 1, "collect_envs", "must be >= 1")
