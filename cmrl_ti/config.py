@@ -400,10 +400,10 @@ class VAEConfig:
     """Adam learning rate (halved on plateau)."""
     batch_size: int = 64
     """Images per batch."""
-    max_epochs: int = 20
-    """Upper bound on epochs (about 30 s each for 30 k frames at 64 x 64 on 2 CPU cores; the pipeline's
-    budget, early stopping may end sooner)."""
-    patience: int = 4
+    max_epochs: int = 8
+    """Upper bound on epochs: the pipeline's CPU budget (about 60 s an epoch for the default dataset, 60 k
+    frames at 64 x 64, on one core); early stopping may end sooner."""
+    patience: int = 3
     """Epochs without held-out improvement before stopping."""
     val_fraction: float = 0.1
     """Held-out fraction (split by episode)."""
@@ -432,9 +432,9 @@ class MemoryConfig:
     """Adam learning rate."""
     batch_size: int = 32
     """Sequences per batch."""
-    max_epochs: int = 10
-    """Upper bound on epochs (about 40 s each on 2 CPU cores for the default dataset)."""
-    patience: int = 5
+    max_epochs: int = 6
+    """Upper bound on epochs: the pipeline's CPU budget (about 80 s an epoch for the default dataset)."""
+    patience: int = 3
     """Epochs without held-out improvement before stopping."""
 
     def __post_init__(self) -> None:

@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from ..config import Config
-from ..config_io import save_yaml, to_dict
+from ..config_io import save_yaml
 from ..policy import write_manifest
 from ..represent.encoder import FrozenEncoder
 from ..represent.vae import normalize_depth

@@ -22,10 +22,12 @@ import contextlib
 import fcntl
 import hashlib
 import json
+import os
 import shutil
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import torch
 
@@ -102,6 +104,10 @@ class Pipeline:
                  log: Callable[[str], None] = print) -> None:
         if variant not in TRAINED_VARIANTS:
             raise ValueError(f"--variant must be one of {', '.join(TRAINED_VARIANTS)}, got {variant!r}")
+        if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+            raise ValueError("cmrl train does not run under torchrun yet: rsl-rl's multi-GPU path needs CUDA + NCCL "
+                             "(one GPU per rank), and the shared stages would need one rank to run them first; "
+                             "see the README's GPU section")
         self.cfg, self.variant, self.device = cfg, variant, torch.device(device)
         self.out_dir = Path(out_dir)
         self.export_dir = Path(export_dir) if export_dir is not None else Path("policies") / variant
@@ -325,8 +331,14 @@ class Pipeline:
 
 
 def _progress(enabled: bool):
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                               TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                     TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[info]}"), disable=not enabled)

@@ -17,35 +17,27 @@ scalars (losses, ``Perf/total_fps``, ``Episode/*_rate`` from the environment) pl
 from __future__ import annotations
 
 import contextlib
-import csv
 import io
 import random
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
 
 from ..config import Config
-from ..fileio import atomic_write_text
 from ..represent.encoder import FrozenEncoder
 from ..represent.vae import atomic_save
 from ..sim.scene_batch import SceneBatch
 from ..task.vec_env import CmrlVecEnv
 from .actor import Actor, ActorPolicy
+from .curves import CURVE, write_curve
 from .settings import PolicyStageConfig
 
 CHECKPOINT = "checkpoint.pt"
-CURVE = "curve.csv"
-CURVE_COLUMNS = ("iteration", "env_steps", "wall_s", "success_mean", "success_std", "collision_rate",
-                 "timeout_rate", "train_success_rate")
-"""Columns of curve.csv: iteration (completed PPO iterations), environment steps so far, training wall-clock
-seconds so far, evaluated success rate (mean and std over the 6 repetitions), pooled collision and timeout
-rates of the evaluation, and the success rate of the training episodes that ended in the last iteration."""
-
-
 @dataclass
 class IterationInfo:
     """What the progress display shows after each iteration."""
@@ -74,23 +66,6 @@ def _set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
 
 
-def write_curve(rows: list[dict[str, Any]], path: str | Path) -> None:
-    """Write curve rows (:data:`CURVE_COLUMNS`) to ``path`` atomically."""
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=CURVE_COLUMNS, lineterminator="\n")
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: ("" if r.get(k) is None else (f"{r[k]:.6g}" if isinstance(r[k], float) else r[k]))
-                    for k in CURVE_COLUMNS})
-    atomic_write_text(path, buf.getvalue())
-
-
-def read_curve(path: str | Path) -> list[dict[str, float]]:
-    """Rows of a curve.csv as floats (empty cells -> NaN)."""
-    with open(path, newline="") as f:
-        return [{k: float(v) if v != "" else float("nan") for k, v in row.items()} for row in csv.DictReader(f)]
-
-
 class PPOTrainer:
     """PPO on ``[s_t, encoder features]`` in the environments of ``scenes``.
 
@@ -115,10 +90,10 @@ class PPOTrainer:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.eval_plan = eval_plan
+        self.seed = seed
         seed_everything(seed)
         self.encoder = encoder
         self.env = CmrlVecEnv(cfg, scenes, device=self.device, features=encoder, num_envs=num_envs)
-        self.env.world.generator.manual_seed(seed)
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model summaries
             self.runner = OnPolicyRunner(self.env, cfg.train.ppo.runner_cfg(), log_dir=str(self.out_dir / "tb"),
                                          device=str(self.device))
@@ -130,6 +105,7 @@ class PPOTrainer:
         self.fps: list[float] = []
         """rsl-rl's steps/s of each iteration of this session (collection + update, no evaluation)."""
         self.stopped = False
+        self._resume_rng: dict[str, Any] | None = None
         self._load()
 
     # ------------------------------------------------------------------------------------------------------------------
@@ -148,8 +124,7 @@ class PPOTrainer:
         self.runner.alg.load(ckpt["ppo"], None, True)
         self.iteration, self.curve, self.wall_s = ckpt["iteration"], ckpt["curve"], ckpt["wall_s"]
         self.stopped = ckpt.get("stopped", False)
-        _set_rng_state(ckpt["rng"])
-        self.env.world.generator.set_state(ckpt["world_rng"])
+        self._resume_rng = {**ckpt["rng"], "world": ckpt["world_rng"]}
 
     def save(self) -> None:
         """Write ``checkpoint.pt`` (atomically) and ``curve.csv``."""
@@ -201,6 +176,14 @@ class PPOTrainer:
         runner, alg, env, stage = self.runner, self.runner.alg, self.env, self.stage
         total = stage.max_iterations
         evaluating = self.eval_plan is not None and runner.gpu_global_rank == 0
+        # Random streams start here (not at construction), so that what happens in between does not matter:
+        # a fresh run from the seed, a resumed one from the checkpoint's state.
+        if self._resume_rng is not None:
+            _set_rng_state(self._resume_rng)
+            env.world.generator.set_state(self._resume_rng["world"])
+        else:
+            seed_everything(self.seed + 1)
+            env.world.generator.manual_seed(self.seed + 1)
         runner.logger.init_logging_writer()
         obs = env.get_observations().to(self.device)
         alg.train_mode()

@@ -12,7 +12,6 @@ import math
 from dataclasses import dataclass, field
 
 
-
 def _check(ok: bool, key: str, message: str) -> None:
     if not ok:
         from ..config import ConfigError  # here: config.py imports this module

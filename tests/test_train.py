@@ -1,0 +1,269 @@
+"""The training pipeline on a tiny configuration: stages, shared artifacts, resume, seeding, export, ONNX."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cmrl_ti.config_io import load_config
+from cmrl_ti.policy import PolicyError, load_policy, read_manifest
+
+TINY = [
+    "num_envs=8", "camera.width_px=32", "camera.height_px=32", "scene.pool_size=4", "episode.max_episode_s=5.0",
+    "represent.vae.latent_dim=8", "represent.vae.max_epochs=1", "represent.vae.batch_size=16",
+    "represent.memory.hidden_dim=16", "represent.memory.max_epochs=1", "represent.memory.sequence_length=12",
+    "represent.memory.horizon_steps=4", "represent.memory.batch_size=8",
+    "train.ppo.actor_hidden_dims=[16]", "train.ppo.critic_hidden_dims=[16]", "train.ppo.num_steps_per_env=4",
+    "train.ppo.num_mini_batches=2", "train.ppo.num_learning_epochs=1",
+    "train.initial.max_iterations=2", "train.initial.eval_every=1", "train.initial.checkpoint_every=1",
+    "train.final.max_iterations=2", "train.final.eval_every=1", "train.final.checkpoint_every=1",
+    "train.collect_episodes=4", "train.collect_envs=4",
+]
+"""Few environments, 32 x 32 images, two PPO iterations, one VAE / LSTM epoch."""
+
+
+def tiny_cfg(*extra: str):
+    return load_config(None, TINY + list(extra))
+
+
+def small_eval_plan(cfg):
+    from cmrl_ti.evaluate.protocol import build_plan, make_protocol
+
+    return build_plan(make_protocol("training", seed=5, repetitions=2, flights=2), cfg, workers=1)
+
+
+@pytest.fixture(scope="module")
+def cmrl_run(rt, tmp_path_factory):
+    """One tiny CMRL pipeline run (all five stages)."""
+    from cmrl_ti.train.pipeline import Pipeline
+
+    root = tmp_path_factory.mktemp("train")
+    cfg = tiny_cfg()
+    pipe = Pipeline(cfg, "cmrl", root / "runs" / "cmrl", export_dir=root / "policies" / "cmrl",
+                    device=rt.torch_device, progress=False, log=lambda s: None)
+    pipe._eval_plan = small_eval_plan(cfg)
+    run = pipe.run()
+    return root, cfg, pipe, run
+
+
+def test_every_stage_produces_loadable_artifacts(cmrl_run):
+    from cmrl_ti.represent.dataset import load_dataset
+    from cmrl_ti.represent.training import load_memory, load_vae
+    from cmrl_ti.train.curves import read_curve
+
+    root, cfg, pipe, run = cmrl_run
+    assert list(run["stages"]) == ["initial", "collect", "represent", "final", "export"]
+    for name in ("initial", "dataset", "vae-ca", "lstm-ca"):
+        assert (pipe.shared(name) / "stage.json").is_file(), name
+    ds = load_dataset(pipe.shared("dataset") / "data")
+    assert ds.episodes == 4 and ds.raw_m.shape[1:] == (32, 32)
+    vae, meta = load_vae(pipe.shared("vae-ca") / "vae.pt")
+    assert meta["target"] == "ca" and vae.latent_dim == 8
+    memory, _ = load_memory(pipe.shared("lstm-ca") / "memory.pt")
+    assert memory.hidden_dim == 16
+    assert pipe.initial_policy().encoder.variant == "random"
+    curve = read_curve(root / "runs" / "cmrl" / "curve.csv")
+    assert [r["iteration"] for r in curve] == [0, 1, 2]
+    assert curve[-1]["env_steps"] == 2 * 4 * 8
+
+
+def test_exported_folder_has_manifest_and_flies(cmrl_run, rt):
+    from cmrl_ti.evaluate.flights import fly
+    from cmrl_ti.evaluate.protocol import plan_for_scene
+    from cmrl_ti.sim.scene import generate_scene
+    from cmrl_ti.sim.scene_batch import pack_scenes
+    from cmrl_ti.sim.world import World
+
+    root, cfg, _, _ = cmrl_run
+    folder = root / "policies" / "cmrl"
+    manifest = read_manifest(folder)
+    assert manifest["kind"] == "actor" and manifest["variant"] == "cmrl" and manifest["profile"] == "cpu"
+    assert set(manifest["stage_wall_s"]) == {"initial", "collect", "represent", "final"}
+    assert manifest["seed"] == 0 and manifest["machine"]["cpu_count"] >= 1 and "git_revision" in manifest
+    assert manifest["onnx_check"]["onnx_max_abs_diff"] <= 1e-4
+    assert {"policy.onnx", "encoder/encoder.pt", "actor.pt", "config.yaml", "curve.csv"} <= set(manifest["files"])
+    assert sum(f.stat().st_size for f in folder.rglob("*") if f.is_file()) < 5e6
+    policy = load_policy(str(folder), cfg, rt.torch_device)
+    scene = generate_scene("nominal", 4.0, 3)
+    plan = plan_for_scene(scene, cfg, flights=3, seed=1)
+    world = World(cfg, pack_scenes([scene]), num_envs=3)
+    rec = fly(world, policy, start_m=torch.as_tensor(plan.start_m, dtype=torch.float32),
+              goal_m=torch.as_tensor(plan.goal_m, dtype=torch.float32), max_steps=20)
+    assert len(rec.outcome) == 3 and (rec.steps >= 1).all()
+
+
+def test_second_variant_reuses_shared_stages(cmrl_run, rt):
+    from cmrl_ti.train.pipeline import Pipeline
+
+    root, cfg, first, _ = cmrl_run
+    pipe = Pipeline(cfg, "carl", root / "runs" / "carl", export_dir=root / "policies" / "carl",
+                    device=rt.torch_device, progress=False, log=lambda s: None)
+    pipe._eval_plan = first._eval_plan
+    run = pipe.run()
+    assert run["stages"]["initial"]["skipped"] and run["stages"]["collect"]["skipped"]
+    assert run["stages"]["represent"]["vae-ca"]["skipped"]
+    assert read_manifest(root / "policies" / "carl")["variant"] == "carl"
+    again = pipe.run()  # everything done: nothing retrained
+    assert again["stages"]["final"]["skipped"]
+
+
+def test_run_folder_of_another_variant_is_refused(cmrl_run, rt):
+    from cmrl_ti.train.pipeline import Pipeline
+
+    root, cfg, _, _ = cmrl_run
+    pipe = Pipeline(cfg, "merl", root / "runs" / "cmrl", device=rt.torch_device, progress=False, log=lambda s: None)
+    with pytest.raises(ValueError, match="variant 'cmrl'"):
+        pipe.run()
+
+
+def test_tampered_policy_file_fails_its_sha256_check(cmrl_run, tmp_path):
+    import shutil
+
+    root, cfg, _, _ = cmrl_run
+    folder = tmp_path / "cmrl"
+    shutil.copytree(root / "policies" / "cmrl", folder)
+    data = bytearray((folder / "actor.pt").read_bytes())
+    data[-10] ^= 0xFF
+    (folder / "actor.pt").write_bytes(bytes(data))
+    with pytest.raises(PolicyError, match=r"actor\.pt fails its sha256 check"):
+        load_policy(str(folder), cfg)
+
+
+def test_policy_for_another_profile_is_refused(cmrl_run):
+    root, _, _, _ = cmrl_run
+    with pytest.raises(PolicyError, match="pass --profile cpu"):
+        load_policy(str(root / "policies" / "cmrl"), load_config(None, [], profile="paper"))
+
+
+def test_plot_curves_writes_png(cmrl_run, tmp_path):
+    from cmrl_ti.cli.main import main
+
+    root, _, _, _ = cmrl_run
+    out = tmp_path / "curves.png"
+    assert main(["plot", "curves", str(root / "runs" / "cmrl"), str(root / "runs" / "carl"), "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["plot", "curves", str(tmp_path), "--out", str(out)]) == 2  # no curve.csv: a clean error
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# PPO trainer
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _trainer(rt, out, cfg, iterations=4, plan=None):
+    from cmrl_ti.represent.encoder import FrozenEncoder
+    from cmrl_ti.sim.scene import generate_pool
+    from cmrl_ti.sim.scene_batch import pack_scenes
+    from cmrl_ti.train.ppo import PPOTrainer
+    from cmrl_ti.train.settings import PolicyStageConfig
+
+    pool = pack_scenes(generate_pool(cfg, 2, 0))
+    enc = FrozenEncoder.random(32, 32, 10.0, seed=1, latent_dim=8, hidden_dim=16)
+    stage = PolicyStageConfig(max_iterations=iterations, eval_every=2, checkpoint_every=1)
+    return PPOTrainer(cfg, stage, pool, enc, out, device=rt.torch_device, seed=3, eval_plan=plan)
+
+
+def test_resume_continues_from_the_checkpoint_iteration(rt, tmp_path):
+    cfg = tiny_cfg()
+    plan = small_eval_plan(cfg)
+    trainer = _trainer(rt, tmp_path, cfg, plan=plan)
+
+    def interrupt(info):
+        if info.iteration == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        trainer.run(interrupt)
+    resumed = _trainer(rt, tmp_path, cfg, plan=plan)
+    assert resumed.iteration == 3  # checkpoint_every=1: the last completed iteration
+    assert [r["iteration"] for r in resumed.curve] == [0, 2]
+    seen = []
+    summary = resumed.run(lambda info: seen.append(info.iteration))
+    assert seen == [4] and summary["iterations"] == 4
+    assert [r["iteration"] for r in resumed.curve] == [0, 2, 4]
+
+
+def test_same_seed_reproduces_the_same_training(rt, tmp_path):
+    cfg = tiny_cfg()
+    a, b = (_trainer(rt, tmp_path / k, cfg, iterations=2) for k in "ab")
+    a.run(), b.run()
+    for pa, pb in zip(a.actor().parameters(), b.actor().parameters()):
+        assert torch.equal(pa, pb)
+
+
+def test_actor_copy_matches_rsl_rl_deterministic_output(rt, tmp_path):
+    from cmrl_ti.train.actor import Actor
+
+    trainer = _trainer(rt, tmp_path, tiny_cfg(), iterations=1)
+    trainer.run()  # the normaliser has statistics now
+    obs = trainer.env.get_observations()
+    ref = trainer.runner.alg.get_policy()(obs)
+    assert torch.allclose(Actor.from_rsl_rl(trainer.runner.alg.get_policy())(obs["policy"]), ref, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# ONNX
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("memory", [True, False])
+def test_onnx_equals_torch_on_recorded_inputs(rt, tmp_path, memory):
+    from cmrl_ti.represent.encoder import FrozenEncoder
+    from cmrl_ti.train.actor import Actor
+    from cmrl_ti.train.export import export_onnx, record_inputs, verify_onnx
+
+    cfg = tiny_cfg()
+    enc = FrozenEncoder.random(32, 32, 10.0, seed=2, latent_dim=8, hidden_dim=16)
+    if not memory:
+        enc = FrozenEncoder(enc.vae, None, variant="carl", max_range_m=10.0)
+    torch.manual_seed(0)
+    actor = Actor(14 + enc.feature_dim, (16, 16))
+    actor.obs_mean.normal_()
+    depth, state = record_inputs(cfg, enc, actor, steps=12, flights=3)
+    assert depth.shape == (12, 3, 32, 32) and state.shape == (12, 3, 14)
+    path = tmp_path / "p.onnx"
+    export_onnx(path, enc, actor)
+    assert verify_onnx(path, enc, actor, depth, state) <= 1e-4
+    with torch.no_grad():  # the check can fail: a changed actor no longer matches the exported graph
+        actor.mlp[0].weight.add_(0.1)
+    assert verify_onnx(path, enc, actor, depth, state) > 1e-3
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The command, killed and restarted
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def test_killed_command_resumes_when_run_again(tmp_path):
+    sets = [a for s in TINY if not s.startswith("train.final.max_iterations")
+            for a in ("--set", s)] + ["--set", "train.final.max_iterations=30"]
+    cmd = [sys.executable, "-m", "cmrl_ti.cli.main", "train", "--variant", "vanilla", "--out", str(tmp_path / "runs" / "v"),
+           "--export", str(tmp_path / "pol"), "--threads", "1", "--no-progress", *sets]
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    ckpt = tmp_path / "runs" / "v" / "final" / "checkpoint.pt"
+    deadline = time.time() + 240
+    while not ckpt.is_file() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert ckpt.is_file(), "the final stage never wrote a checkpoint"
+    done = torch.load(ckpt, weights_only=False)["iteration"]
+    assert 1 <= done < 30
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert f"resuming from iteration {done}" in out.stdout
+    summary = json.loads(out.stdout[out.stdout.index("{"):])
+    assert summary["variant"] == "vanilla"
+    assert read_manifest(tmp_path / "pol")["variant"] == "vanilla"
+    assert Path(tmp_path / "runs" / "v" / "curve.csv").read_text().count("\n") == 32  # header + iterations 0..30
