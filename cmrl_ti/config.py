@@ -460,6 +460,34 @@ class RepresentConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class DeployConfig:
+    """Deployment: setpoint shaping limits and the nodes' timing."""
+
+    max_speed_mps: float = 4.0
+    """Speed limit (each axis) of the shaped setpoints."""
+    max_jerk_mps3: float = 40.0
+    """Jerk limit (each axis) of the shaped setpoints: a 4 m/s^2 step in 0.1 s, as fast as the training
+    dynamics' 0.1 s acceleration lag."""
+    max_yaw_accel_radps2: float = 2.0
+    """Yaw acceleration limit of the shaped setpoints."""
+    max_yaw_jerk_radps3: float = 10.0
+    """Yaw jerk limit of the shaped setpoints."""
+    setpoint_hz: float = 100.0
+    """Shaper output and vehicle (HIL) rate."""
+    command_timeout_s: float = 0.3
+    """Shaper watchdog: no valid command for this long -> failsafe (brake, hold)."""
+    stale_depth_s: float = 0.3
+    """Policy node: newest depth older than this -> stop commanding."""
+    stale_odom_s: float = 0.2
+    """Policy node: newest odometry older than this -> stop commanding."""
+
+    def __post_init__(self) -> None:
+        for k in ("max_speed_mps", "max_jerk_mps3", "max_yaw_accel_radps2", "max_yaw_jerk_radps3", "setpoint_hz",
+                  "command_timeout_s", "stale_depth_s", "stale_odom_s"):
+            _check(getattr(self, k) > 0, k, "must be positive")
+
+
+@dataclass(frozen=True, kw_only=True)
 class Config:
     """Everything one simulation run needs."""
 
@@ -481,6 +509,8 @@ class Config:
     """CA preprocessing, VAE and LSTM."""
     train: TrainConfig = field(default_factory=TrainConfig)
     """PPO and the training pipeline's stages (``train/settings.py``)."""
+    deploy: DeployConfig = field(default_factory=DeployConfig)
+    """Deployment nodes."""
     num_envs: int = 512
     """Parallel environments."""
     seed: int = 0

@@ -36,7 +36,11 @@ def _unit(v: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
 
 def goal_geometry(world: World, reward: RewardConfig) -> dict[str, torch.Tensor]:
     """Distances and directions to the goal. Each value has shape (N,) or (N, 3)."""
-    d = world.goal_w - world.pos_w
+    return _geometry(world.pos_w, world.goal_w, reward)
+
+
+def _geometry(pos_w: torch.Tensor, goal_w: torch.Tensor, reward: RewardConfig) -> dict[str, torch.Tensor]:
+    d = goal_w - pos_w
     d_hor = d[:, :2].norm(dim=-1)
     return {"d": d, "d_hor": d_hor, "log_d_hor": torch.log(d_hor.clamp_min(reward.min_log_distance_m)),
             "d_z": d[:, 2], "d_norm": _unit(d)}
@@ -44,9 +48,14 @@ def goal_geometry(world: World, reward: RewardConfig) -> dict[str, torch.Tensor]
 
 def observation(world: World, reward: RewardConfig) -> torch.Tensor:
     """The state part ``s_t`` of the observation. Shape: (N, 14)."""
-    g = goal_geometry(world, reward)
-    return torch.cat([g["log_d_hor"][:, None], g["d_z"][:, None], g["d_norm"], world.vel_w, world.euler_rad,
-                      world.omega_b], dim=-1)
+    return state_vector(world.pos_w, world.vel_w, world.euler_rad, world.omega_b, world.goal_w, reward)
+
+
+def state_vector(pos_w: torch.Tensor, vel_w: torch.Tensor, euler_rad: torch.Tensor, omega_b: torch.Tensor,
+                 goal_w: torch.Tensor, reward: RewardConfig) -> torch.Tensor:
+    """``s_t`` from explicit state (simulator or odometry). Inputs (N, 3) each; returns (N, 14)."""
+    g = _geometry(pos_w, goal_w, reward)
+    return torch.cat([g["log_d_hor"][:, None], g["d_z"][:, None], g["d_norm"], vel_w, euler_rad, omega_b], dim=-1)
 
 
 def progress_terms(world: World, reward: RewardConfig) -> dict[str, torch.Tensor]:

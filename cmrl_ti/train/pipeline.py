@@ -129,7 +129,8 @@ class Pipeline:
 
     def _check_run_folder(self) -> dict[str, Any]:
         """Refuse to resume a run folder made with another variant or configuration."""
-        cfg_hash = _hash(to_dict(self.cfg))
+        # Deployment settings do not change what training produces.
+        cfg_hash = _hash({k: v for k, v in to_dict(self.cfg).items() if k != "deploy"})
         if self.run_file.is_file():
             run = json.loads(self.run_file.read_text())
             if run["variant"] != self.variant or run["config_hash"] != cfg_hash:

@@ -1,0 +1,125 @@
+"""``cmrl deploy policy|shaper|hil|run``: the deployment nodes over zenoh (loopback by default)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .common import CommandError, build_config, config_options
+
+
+def _net_options() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("network (default: loopback only, multicast scouting off)")
+    g.add_argument("--vehicle", default="uav0", help="vehicle name in the key expressions cmrl/<vehicle>/...")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="zenoh JSON5 configuration (TLS, access control); replaces the defaults above")
+    return p
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("deploy", help="deployment nodes: policy, shaper, HIL vehicle, all three")
+    dsub = p.add_subparsers(dest="deploy_command", required=True, metavar="NODE")
+    parents = [config_options(), _net_options()]
+    pol = dsub.add_parser("policy", parents=parents, help="companion-computer node: depth + odometry -> commands")
+    pol.add_argument("--policy", required=True, help="policy folder, e.g. policies/cmrl")
+    pol.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="inference engine")
+    pol.set_defaults(func=run_policy)
+    sh = dsub.add_parser("shaper", parents=parents, help="10 Hz commands -> 100 Hz ruckig setpoints, watchdog")
+    sh.set_defaults(func=run_shaper)
+    hil = dsub.add_parser("hil", parents=parents, help="the simulator as the vehicle")
+    hil.add_argument("--scene", required=True, help="scene file (cmrl scene generate)")
+    hil.add_argument("--flights", type=int, default=1, help="flights (the scene's own start/goal first)")
+    hil.add_argument("--seed", type=int, default=0, help="seed of the extra flights' endpoints")
+    hil.add_argument("--out", default=None, help="folder for flights.json")
+    hil.set_defaults(func=run_hil)
+    run = dsub.add_parser("run", parents=[config_options()], help="all three nodes on loopback; flight outcomes")
+    run.add_argument("--policy", required=True, help="policy folder")
+    run.add_argument("--scene", required=True, help="scene file")
+    run.add_argument("--flights", type=int, default=1, help="flights")
+    run.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="policy node's engine")
+    run.add_argument("--vehicle", default="uav0", help="vehicle name")
+    run.add_argument("--out", default="out/deploy", help="logs and flights.json (default out/deploy)")
+    run.set_defaults(func=run_all)
+
+
+def _net(args: argparse.Namespace) -> dict:
+    return {"listen": args.listen, "connect": args.connect, "config_file": args.zenoh_config}
+
+
+def _log(line: str) -> None:
+    print(line, flush=True)
+
+
+def run_policy(args: argparse.Namespace) -> int:
+    from cmrl_ti import runtime
+    from cmrl_ti.deploy.nodes import run_policy as node
+    from cmrl_ti.policy import read_manifest
+
+    cfg = build_config(args)
+    read_manifest(args.policy)  # fail fast on a bad folder
+    runtime.init("cpu", cpu_threads=args.threads or 1)
+    node(args.policy, cfg, vehicle=args.vehicle, runtime=args.runtime, log=_log, **_net(args))
+    return 0
+
+
+def run_shaper(args: argparse.Namespace) -> int:
+    from cmrl_ti.deploy.nodes import run_shaper as node
+
+    node(build_config(args), vehicle=args.vehicle, log=_log, **_net(args))
+    return 0
+
+
+def _flights(scene, cfg, count: int, seed: int):
+    from cmrl_ti.evaluate.protocol import plan_for_scene
+
+    plan = plan_for_scene(scene, cfg, flights=count, seed=seed)
+    return [(plan.start_m[i].tolist(), plan.goal_m[i].tolist()) for i in range(plan.size)]
+
+
+def run_hil(args: argparse.Namespace) -> int:
+    from cmrl_ti import runtime
+    from cmrl_ti.deploy.nodes import run_hil as node
+    from cmrl_ti.sim.scene import Scene
+
+    if args.flights < 1:
+        raise CommandError("--flights must be >= 1")
+    cfg = build_config(args)
+    scene = Scene.load(args.scene)
+    runtime.init("cpu", cpu_threads=args.threads or 1)
+    reports = node(cfg, scene, _flights(scene, cfg, args.flights, args.seed), vehicle=args.vehicle,
+                   out_dir=args.out, log=_log, **_net(args))
+    ok = sum(r["outcome"] == "arrive" for r in reports)
+    _log(f"hil: {ok}/{len(reports)} flights reached the goal")
+    return 0
+
+
+def run_all(args: argparse.Namespace) -> int:
+    from cmrl_ti.deploy.launch import launch
+    from cmrl_ti.policy import read_manifest
+    from cmrl_ti.sim.scene import Scene
+
+    if args.flights < 1:
+        raise CommandError("--flights must be >= 1")
+    read_manifest(args.policy)
+    Scene.load(args.scene)
+    build_config(args)  # validate overrides before starting anything
+    passthrough = [a for o in args.overrides for a in ("--set", o)]
+    if args.config:
+        passthrough += ["--config", args.config]
+    if args.profile:
+        passthrough += ["--profile", args.profile]
+    reports = launch(args.policy, args.scene, args.out, flights=args.flights, vehicle=args.vehicle,
+                     config_args=passthrough, runtime=args.runtime)
+    for r in reports:
+        print(f"flight {r['flight']}: {r['outcome']} after {r['time_s']:.1f} s, {r['path_m']:.1f} m, depth->command "
+              f"p99 {r['depth_to_command_ms_p99']:.1f} ms")
+    ok = sum(r["outcome"] == "arrive" for r in reports)
+    print(json.dumps({"flights": len(reports), "arrived": ok, "out": args.out}))
+    sys.stdout.flush()
+    return 0

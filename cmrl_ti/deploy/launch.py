@@ -1,0 +1,95 @@
+"""``cmrl deploy run``: the policy node, the shaper and the HIL vehicle as three processes on loopback.
+
+The vehicle listens on a free loopback port; the other two connect to it. The launcher waits for the vehicle
+to finish its flights, then stops the other nodes (SIGINT, then SIGKILL after a grace period). Ctrl-C stops
+everything. Each node's output goes to ``<out>/<node>.log``; the vehicle's flight reports to
+``<out>/flights.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_port(port: int, timeout_s: float) -> bool:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.1)
+    return False
+
+
+def stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
+    """SIGINT, then SIGKILL if it has not exited within ``grace_s``."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def launch(policy: str, scene: str, out_dir: str | Path, *, flights: int = 1, vehicle: str = "uav0",
+           config_args: Sequence[str] = (), runtime: str = "torch", timeout_s: float = 900.0) -> list[dict[str, Any]]:
+    """Run the three nodes; returns the vehicle's flight reports (``flights.json``)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    # A full mesh on loopback: every node listens on its own port and connects to the ones started before
+    # it (zenoh peers do not route for each other).
+    ports = {name: free_port() for name in ("hil", "shaper", "policy")}
+    ep = {name: f"tcp/127.0.0.1:{p}" for name, p in ports.items()}
+    port = ports["hil"]
+    base = [sys.executable, "-m", "cmrl_ti.cli.main", "deploy"]
+    common = ["--vehicle", vehicle, *config_args]
+    specs = {
+        "hil": [*base, "hil", "--scene", scene, "--flights", str(flights), "--out", str(out),
+                "--listen", ep["hil"], *common],
+        "shaper": [*base, "shaper", "--listen", ep["shaper"], "--connect", ep["hil"], *common],
+        "policy": [*base, "policy", "--policy", policy, "--runtime", runtime, "--listen", ep["policy"],
+                   "--connect", ep["hil"], "--connect", ep["shaper"], *common],
+    }
+    procs: dict[str, subprocess.Popen] = {}
+    logs = {name: open(out / f"{name}.log", "w") for name in specs}
+    try:
+        procs["hil"] = subprocess.Popen(specs["hil"], stdout=logs["hil"], stderr=subprocess.STDOUT)
+        if not _wait_port(port, 60.0):
+            raise RuntimeError(f"the vehicle node did not open {ep['hil']}; see {out / 'hil.log'}")
+        for name in ("shaper", "policy"):
+            procs[name] = subprocess.Popen(specs[name], stdout=logs[name], stderr=subprocess.STDOUT)
+            if name == "shaper" and not _wait_port(ports["shaper"], 60.0):
+                raise RuntimeError(f"the shaper node did not open {ep['shaper']}; see {out / 'shaper.log'}")
+        t0 = time.monotonic()
+        while procs["hil"].poll() is None:
+            for name in ("shaper", "policy"):
+                if procs[name].poll() is not None:
+                    raise RuntimeError(f"the {name} node exited with status {procs[name].returncode}; "
+                                       f"see {out / (name + '.log')}")
+            if time.monotonic() - t0 > timeout_s:
+                raise TimeoutError(f"the flights did not finish in {timeout_s:.0f} s")
+            time.sleep(0.2)
+        if procs["hil"].returncode != 0:
+            raise RuntimeError(f"the vehicle node failed (status {procs['hil'].returncode}); see {out / 'hil.log'}")
+    finally:
+        for p in procs.values():
+            stop_process(p)
+        for f in logs.values():
+            f.close()
+    return json.loads((out / "flights.json").read_text())

@@ -1,0 +1,269 @@
+"""The three deployment processes: policy node, shaper node, hardware-in-the-loop vehicle.
+
+Each ``run_*`` function opens a :class:`~cmrl_ti.deploy.transport.Node`, wires validated subscriptions to
+its core (``controller.PolicyCore``, ``shaping.Shaper``, ``vehicle.SimVehicle``), runs its loop at its rate,
+publishes a status heartbeat once a second, and returns on ``stop`` (Ctrl-C in the CLI).
+
+Topics (under ``cmrl/<vehicle>/``): the vehicle publishes ``depth`` (10 Hz), ``odom`` (100 Hz), ``goal`` (1 Hz
+and on every new flight) and ``report`` (end of each flight); the policy node publishes ``cmd`` (one per depth
+frame); the shaper publishes ``setpoint`` (100 Hz). Every node publishes ``status/<node>``.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import Config
+from . import messages
+from .transport import Node, run_loop
+
+
+def _percentile(values: Sequence[float], q: float) -> float:
+    return float(np.percentile(values, q)) if len(values) else 0.0
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Policy node
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def run_policy(policy_spec: str, cfg: Config, *, vehicle: str = "uav0", runtime: str = "torch",
+               stop: threading.Event | None = None, log: Callable[[str], None] = print, **net: Any) -> None:
+    """Subscribe depth / odometry / goal, command once per depth frame, stop commanding when inputs go stale."""
+    from .controller import PolicyCore, load_controller
+
+    core = PolicyCore(load_controller(policy_spec, cfg, runtime), cfg)
+    node = Node("policy", vehicle, **net)
+    lock = threading.Lock()
+    latencies: list[float] = []
+    last_reason = [""]
+
+    def on_depth(frame: messages.DepthFrame, t_ns: int) -> None:
+        with lock:
+            out = core.on_depth(frame, t_ns)
+            if out is None:
+                return
+            cmd = messages.Command(node.header("cmd"), core.goal.goal_id, out[:3], out[3], frame.header.stamp_ns)
+        node.publish("cmd", cmd)
+        latencies.append((time.time_ns() - frame.header.stamp_ns) * 1e-6)
+        del latencies[:-100]
+
+    def on_odom(msg, t_ns):
+        with lock:
+            core.on_odom(msg, t_ns)
+
+    def on_goal(msg, t_ns):
+        with lock:
+            core.on_goal(msg)
+
+    node.subscribe("depth", on_depth)
+    node.subscribe("odom", on_odom)
+    node.subscribe("goal", on_goal)
+    next_status = [0.0]
+
+    def body(now: float) -> bool:
+        node.tick()
+        with lock:
+            reason = core.stale(time.time_ns()) or core.reason
+        node.mode = "commanding" if reason == "commanding" else "holding"
+        node.detail = reason
+        node.latency_ms = _percentile(latencies, 50)
+        if reason != last_reason[0]:
+            log(f"policy: {reason}")
+            last_reason[0] = reason
+        if now >= next_status[0]:
+            node.publish_status()
+            next_status[0] = now + 1.0
+        return True
+
+    try:
+        run_loop(cfg.dynamics.control_hz, body, stop)
+    finally:
+        node.close()
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Shaper node
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def run_shaper(cfg: Config, *, vehicle: str = "uav0", stop: threading.Event | None = None,
+               log: Callable[[str], None] = print, **net: Any) -> None:
+    """Commands in, 100 Hz setpoints out; watchdog to failsafe; re-synchronised to odometry on a new goal."""
+    from .shaping import Shaper
+
+    shaper = Shaper(cfg)
+    node = Node("shaper", vehicle, **net)
+    lock = threading.Lock()
+    state: dict[str, Any] = {"odom": None, "goal_id": -1, "pending_sync": False}
+
+    def on_cmd(cmd: messages.Command, t_ns: int) -> None:
+        with lock:
+            if cmd.goal_id == state["goal_id"] and not state["pending_sync"]:
+                shaper.command(cmd.acc_mps2, cmd.yaw_rate_radps, time.monotonic())
+            else:
+                node.rejected["stale_goal"] += 1
+
+    def on_odom(msg: messages.Odometry, t_ns: int) -> None:
+        with lock:
+            state["odom"] = msg
+
+    def on_goal(msg: messages.Goal, t_ns: int) -> None:
+        with lock:
+            if msg.goal_id != state["goal_id"]:
+                state["goal_id"], state["pending_sync"] = msg.goal_id, True
+
+    node.subscribe("cmd", on_cmd)
+    node.subscribe("odom", on_odom)
+    node.subscribe("goal", on_goal)
+    next_status = [0.0]
+    last_mode = [""]
+
+    def body(now: float) -> bool:
+        node.tick()
+        with lock:
+            if state["pending_sync"] and state["odom"] is not None:
+                o = state["odom"]
+                shaper.sync(o.pos_m, o.euler_rad[2])
+                state["pending_sync"] = False
+            sp = shaper.step(now)
+            goal_id = state["goal_id"] if not state["pending_sync"] else -1
+            node.rejected["clamped"] = shaper.clamped
+        node.publish("setpoint", messages.Setpoint(
+            node.header("setpoint"), goal_id, sp.mode, tuple(sp.pos_m), tuple(sp.vel_mps), tuple(sp.acc_mps2),
+            sp.yaw_rad, sp.yaw_rate_radps, tuple(sp.quat_wxyz), sp.thrust_n))
+        node.mode = sp.mode
+        if sp.mode != last_mode[0]:
+            log(f"shaper: {sp.mode}")
+            last_mode[0] = sp.mode
+        if now >= next_status[0]:
+            node.publish_status()
+            next_status[0] = now + 1.0
+        return True
+
+    try:
+        run_loop(cfg.deploy.setpoint_hz, body, stop)
+    finally:
+        node.close()
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Hardware-in-the-loop vehicle
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def run_hil(cfg: Config, scene, flights: list[tuple[Sequence[float], Sequence[float]]], *, vehicle: str = "uav0",
+            out_dir: str | Path | None = None, wait_for: Sequence[str] = ("policy", "shaper"),
+            wait_timeout_s: float = 60.0, stop: threading.Event | None = None,
+            log: Callable[[str], None] = print, **net: Any) -> list[dict[str, Any]]:
+    """Fly ``flights`` (start, goal) in ``scene`` with the simulator as the vehicle; returns one report a flight.
+
+    Waits until the ``wait_for`` nodes publish a status, then for each flight: reset, publish odometry for
+    0.3 s, publish the goal, then step at 100 Hz on the newest setpoint of this flight (hold without one),
+    render and publish depth at 10 Hz, until an event or the episode time limit.
+    """
+    from .vehicle import SimVehicle
+
+    sim = SimVehicle(cfg, scene)
+    node = Node("hil", vehicle, **net)
+    lock = threading.Lock()
+    latest: dict[str, Any] = {"setpoint": None}
+    seen: set[str] = set()
+    latencies: list[float] = []
+
+    def on_setpoint(sp: messages.Setpoint, t_ns: int) -> None:
+        with lock:
+            latest["setpoint"] = sp
+
+    def on_status(st: messages.Status, t_ns: int) -> None:
+        with lock:
+            seen.add(st.node)
+
+    def on_cmd(cmd: messages.Command, t_ns: int) -> None:
+        with lock:
+            latencies.append((t_ns - cmd.depth_stamp_ns) * 1e-6)
+
+    node.subscribe("setpoint", on_setpoint)
+    node.subscribe("cmd", on_cmd)
+    for other in wait_for:
+        node.subscribe(f"status/{other}", on_status, kind="status")
+    t0 = time.monotonic()
+    while not set(wait_for) <= seen:
+        if (stop is not None and stop.is_set()) or time.monotonic() - t0 > wait_timeout_s:
+            node.close()
+            raise TimeoutError(f"nodes {sorted(set(wait_for) - seen)} did not come up in {wait_timeout_s:.0f} s")
+        node.publish_status()
+        time.sleep(0.1)
+    render_every = max(1, int(round(cfg.deploy.setpoint_hz / cfg.dynamics.control_hz)))
+    max_steps = int(round(cfg.episode.max_episode_s * cfg.deploy.setpoint_hz))
+    reports: list[dict[str, Any]] = []
+    try:
+        for goal_id, (start, goal) in enumerate(flights):
+            if stop is not None and stop.is_set():
+                break
+            sim.reset(start, goal)
+            with lock:
+                latencies.clear()
+            goal_msg = lambda: messages.Goal(node.header("goal"), goal_id, tuple(float(g) for g in goal))  # noqa: E731
+            positions = [sim.pos_m]
+            state = {"k": 0, "outcome": None, "path": 0.0}
+            settle = int(0.3 * cfg.deploy.setpoint_hz)
+
+            def body(now: float) -> bool:
+                k = state["k"]
+                if k == settle or (k > settle and k % int(cfg.deploy.setpoint_hz) == 0):
+                    node.publish("goal", goal_msg())
+                with lock:
+                    sp = latest["setpoint"]
+                sp = sp if (k > settle and sp is not None and sp.goal_id == goal_id and sp.mode != "idle") else None
+                event = sim.step(sp) if k > settle else None
+                p = sim.pos_m
+                state["path"] += float(np.linalg.norm(p - positions[-1]))
+                positions.append(p)
+                node.publish("odom", messages.Odometry(node.header("odom"), tuple(p), tuple(sim.vel_mps),
+                                                       tuple(sim.euler_rad), tuple(sim.omega_radps)))
+                if k % render_every == 0:
+                    node.publish("depth", messages.depth_frame(sim.render(), node._seq["depth"], time.time_ns()))
+                    node._seq["depth"] += 1
+                node.tick()
+                if k % int(cfg.deploy.setpoint_hz) == 0:
+                    node.mode = f"flight {goal_id}"
+                    node.publish_status()
+                state["k"] = k + 1
+                if event is not None:
+                    state["outcome"] = event
+                    return False
+                if k - settle >= max_steps:
+                    state["outcome"] = "timeout"
+                    return False
+                return True
+
+            run_loop(cfg.deploy.setpoint_hz, body, stop)
+            outcome = state["outcome"] or "aborted"
+            if outcome == "arrive":  # hold a moment so the other nodes see the end of the flight
+                time.sleep(0.2)
+            time_s = max(0, state["k"] - settle) / cfg.deploy.setpoint_hz
+            node.publish("report", messages.FlightReport(node.header("report"), goal_id, outcome, time_s,
+                                                         state["path"]))
+            with lock:
+                lat = list(latencies)
+            reports.append({"flight": goal_id, "outcome": outcome, "time_s": time_s, "path_m": state["path"],
+                            "start_m": list(map(float, start)), "goal_m": list(map(float, goal)),
+                            "depth_to_command_ms_p50": _percentile(lat, 50),
+                            "depth_to_command_ms_p99": _percentile(lat, 99), "commands": len(lat),
+                            "positions_m": np.array(positions).round(3).tolist()})
+            log(f"hil: flight {goal_id}: {outcome} after {time_s:.1f} s, {state['path']:.1f} m flown")
+    finally:
+        node.close()
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "flights.json").write_text(json.dumps(reports, indent=1) + "\n")
+    return reports
