@@ -61,7 +61,8 @@ class Shaper:
     """The shaping state machine (see the module docstring).
 
     Args:
-        cfg: Limits (``dynamics.accel_limit_mps2``, ``dynamics.yaw_rate_limit_radps``, ``deploy.*``), command period (``dynamics.control_hz``) and output rate (``deploy.setpoint_hz``).
+        cfg: Limits (``dynamics.accel_limit_mps2``, ``dynamics.yaw_rate_limit_radps``, ``deploy.*``), command
+            period (``dynamics.control_hz``) and output rate (``deploy.setpoint_hz``).
     """
 
     def __init__(self, cfg: Config) -> None:
@@ -107,7 +108,7 @@ class Shaper:
         r_c = float(np.clip(yaw_rate_radps, -self.yaw_rate_limit, self.yaw_rate_limit))
         self.clamped += int(not (np.array_equal(a, a_c) and r_c == yaw_rate_radps))
         c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
-        a_w = np.array([c * a_c[0] - s * a_c[1], s * a_c[0] + c * a_c[1], a_c[2]])
+        a_w = np.clip([c * a_c[0] - s * a_c[1], s * a_c[0] + c * a_c[1], a_c[2]], -self.acc_limit, self.acc_limit)
         v_max = self.cfg.deploy.max_speed_mps
         v = np.clip(np.asarray(self._inp.current_velocity[:3]) + a_w * self.command_period_s, -v_max, v_max)
         self._inp.target_velocity = [float(x) for x in v] + [r_c]
