@@ -30,6 +30,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--reference-steps", type=int, default=2, help="timed steps with the reference renderer")
     s.add_argument("--pool", type=int, default=None, help="scene pool size (default: config scene.pool_size)")
     s.set_defaults(func=run_sim)
+    d = bsub.add_parser("deploy", parents=[config_options()], help="deployment inference time and loopback latency",
+                        description="Per-frame inference (encoder + LSTM + actor, batch 1, one thread; torch and "
+                                    "onnxruntime) and depth-published -> command-received latency over zenoh on "
+                                    "loopback with a policy node process.")
+    d.add_argument("--policy", default="policies/cmrl", help="policy folder (default policies/cmrl)")
+    d.add_argument("--frames", type=int, default=500, help="frames for the inference timing")
+    d.add_argument("--loopback-frames", type=int, default=200, help="frames over loopback (10 Hz; 0 skips)")
+    d.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="policy node's engine")
+    d.set_defaults(func=run_deploy)
 
 
 def _sync() -> None:
@@ -128,4 +137,21 @@ def run_encoder(args: argparse.Namespace) -> int:
                            max_range_m=cfg.camera.max_range_m, device=rt.torch_device)
     print_json({"benchmark": "encoder", "device": rt.device, "threads": rt.cpu_threads, "profile": cfg.camera.profile,
                 **result})
+    return 0
+
+
+def run_deploy(args: argparse.Namespace) -> int:
+    from cmrl_ti import runtime
+    from cmrl_ti.deploy.bench import bench_inference, bench_loopback
+    from cmrl_ti.policy import read_manifest
+
+    read_manifest(args.policy)
+    cfg = build_config(args)
+    runtime.init("cpu", cpu_threads=1)
+    out = {"policy": args.policy, "inference": bench_inference(args.policy, cfg, frames=args.frames)}
+    if args.loopback_frames > 0:
+        passthrough = [a for o in args.overrides for a in ("--set", o)]
+        out["loopback"] = bench_loopback(args.policy, cfg, frames=args.loopback_frames, runtime=args.runtime,
+                                         config_args=passthrough)
+    print_json(out)
     return 0

@@ -1,0 +1,101 @@
+"""``cmrl bench deploy``: inference time per frame, and depth -> command latency over loopback.
+
+- ``inference``: encoder + LSTM + actor for one frame (batch 1) on one CPU thread, torch and onnxruntime,
+  over recorded-looking inputs (random depth and state; the time does not depend on the values).
+- ``loopback``: a policy node in its own process; this process publishes odometry (100 Hz), a goal and depth
+  frames (10 Hz) over zenoh on loopback and receives the commands; latency is the command's arrival time minus
+  the stamp of the depth frame it answers (same clock), inference included.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..config import Config
+
+
+def _stats(ms: list[float]) -> dict[str, float]:
+    a = np.asarray(ms)
+    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max()), "mean_ms": float(a.mean()), "samples": int(a.size)}
+
+
+def bench_inference(policy_dir: str, cfg: Config, frames: int = 500, warmup: int = 20) -> dict[str, Any]:
+    """Per-frame inference time (ms) of the torch and onnxruntime paths on one thread."""
+    from ..policy import load_policy
+    from .controller import OnnxPolicy
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        h, w = cfg.camera.height_px, cfg.camera.width_px
+        depth = torch.rand(frames + warmup, 1, h, w, generator=gen) * cfg.camera.max_range_m
+        state = torch.randn(frames + warmup, 1, 14, generator=gen)
+        out: dict[str, Any] = {"threads": 1, "frames": frames}
+        for name, pol in (("torch", load_policy(policy_dir, cfg)), ("onnx", OnnxPolicy(policy_dir, threads=1))):
+            pol.reset(torch.ones(1, dtype=torch.bool))
+            times = []
+            for i in range(frames + warmup):
+                t0 = time.perf_counter()
+                pol(depth[i], state[i])
+                if i >= warmup:
+                    times.append(1e3 * (time.perf_counter() - t0))
+            out[name] = _stats(times)
+        return out
+    finally:
+        torch.set_num_threads(before)
+
+
+def bench_loopback(policy_dir: str, cfg: Config, frames: int = 200, runtime: str = "torch",
+                   config_args: list[str] | None = None) -> dict[str, Any]:
+    """Depth published -> command received latency (ms) with a policy node process on loopback."""
+    from . import messages as m
+    from .launch import free_port, stop_process
+    from .transport import Node, run_loop
+
+    ep = [f"tcp/127.0.0.1:{free_port()}" for _ in range(2)]
+    node = Node("bench", "bench0", listen=[ep[0]])
+    proc = subprocess.Popen([sys.executable, "-m", "cmrl_ti.cli.main", "deploy", "policy", "--policy", policy_dir,
+                             "--runtime", runtime, "--vehicle", "bench0", "--listen", ep[1], "--connect", ep[0],
+                             "--threads", "1", *(config_args or [])],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    latencies: list[float] = []
+    up = threading.Event()
+    node.subscribe("status/policy", lambda st, t: up.set(), kind="status")
+    node.subscribe("cmd", lambda c, t: latencies.append((t - c.depth_stamp_ns) * 1e-6))
+    rng = np.random.default_rng(0)
+    h, w = cfg.camera.height_px, cfg.camera.width_px
+    images = [rng.uniform(1.0, cfg.camera.max_range_m, (h, w)) for _ in range(8)]
+    try:
+        if not up.wait(120):
+            raise RuntimeError("the policy node did not start")
+        odom = m.Odometry(node.header("odom"), (0.0, 1.0, 3.0), (0.0, 0.5, 0.0), (0.0, 0.0, 1.57), (0.0, 0.0, 0.0))
+        k = {"i": 0}
+
+        def body(now: float) -> bool:
+            i = k["i"]
+            node.publish("odom", m.Odometry(node.header("odom"), odom.pos_m, odom.vel_mps, odom.euler_rad,
+                                            odom.omega_radps))
+            if i % 100 == 0:
+                node.publish("goal", m.Goal(node.header("goal"), 0, (0.0, 29.0, 3.0)))
+            if i % 10 == 5:
+                node.publish("depth", m.depth_frame(images[(i // 10) % 8], i // 10, time.time_ns()))
+            k["i"] = i + 1
+            return (i // 10) < frames + 5
+
+        run_loop(100.0, body)
+        time.sleep(0.5)
+    finally:
+        stop_process(proc)
+        node.close()
+    if len(latencies) < frames // 2:
+        raise RuntimeError(f"only {len(latencies)} commands came back for {frames} frames")
+    return {"runtime": runtime, "frames_sent": frames + 5, "commands": len(latencies), **_stats(latencies[5:])}
