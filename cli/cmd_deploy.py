@@ -38,6 +38,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     hil.add_argument("--seed", type=int, default=0, help="seed of the extra flights' endpoints")
     hil.add_argument("--out", default=None, help="folder for flights.json")
     hil.set_defaults(func=run_hil)
+    rec = dsub.add_parser("record", parents=parents, help="record received depth + odometry as a dataset")
+    rec.add_argument("--out", required=True, help="dataset folder to create")
+    rec.add_argument("--duration", type=float, default=None, help="seconds to record (default: until Ctrl-C)")
+    rec.set_defaults(func=run_record)
     run = dsub.add_parser("run", parents=[config_options()], help="all three nodes on loopback; flight outcomes")
     run.add_argument("--policy", required=True, help="policy folder")
     run.add_argument("--scene", required=True, help="scene file")
@@ -96,6 +100,17 @@ def run_hil(args: argparse.Namespace) -> int:
                    out_dir=args.out, log=_log, **_net(args))
     ok = sum(r["outcome"] == "arrive" for r in reports)
     _log(f"hil: {ok}/{len(reports)} flights reached the goal")
+    return 0
+
+
+def run_record(args: argparse.Namespace) -> int:
+    from cmrl_ti import runtime
+    from cmrl_ti.deploy.nodes import run_record as node
+
+    cfg = build_config(args)
+    runtime.init("cpu", cpu_threads=args.threads or 1)
+    manifest = node(cfg, args.out, vehicle=args.vehicle, duration_s=args.duration, log=_log, **_net(args))
+    _log(f"record: {manifest['episodes']} episodes, {manifest['frames']} frames -> {args.out}")
     return 0
 
 

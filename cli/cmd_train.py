@@ -45,6 +45,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--out", required=True, help="output folder, e.g. runs/NAME/lstm")
     m.add_argument("--seed", type=int, default=0, help="seed (use the VAE's to hold out the same episodes)")
     m.set_defaults(func=run_lstm)
+    f = tsub.add_parser("finetune", parents=[config_options()], help="adapt a policy's VAE + LSTM to recorded frames",
+                        description="Sim-to-real fine-tuning (paper Section 5.7): continue training the policy's "
+                                    "VAE and LSTM on a recorded dataset (cmrl deploy record) at a reduced learning "
+                                    "rate, actor frozen, and export a new policy folder.")
+    f.add_argument("--data", required=True, help="recorded dataset folder")
+    f.add_argument("--policy", required=True, help="policy folder to start from, e.g. policies/cmrl")
+    f.add_argument("--out", required=True, help="new policy folder, e.g. policies/cmrl-ft")
+    f.add_argument("--lr-scale", type=float, default=0.1, help="learning rate factor (default 0.1)")
+    f.add_argument("--epochs", type=int, default=None, help="epochs of each (default: the configuration's)")
+    f.set_defaults(func=run_finetune)
 
 
 def run_pipeline(args: argparse.Namespace) -> int:
@@ -66,6 +76,19 @@ def run_pipeline(args: argparse.Namespace) -> int:
                       "mean_fps": final.get("mean_fps"),
                       "iterations_to_0.77": final.get("iterations_to_0.77"),
                       "iterations_to_0.90": final.get("iterations_to_0.90")}, indent=2, default=float))
+    return 0
+
+
+def run_finetune(args: argparse.Namespace) -> int:
+    from cmrl_ti import runtime
+    from cmrl_ti.train.finetune import finetune
+
+    cfg = build_config(args)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
+    out = finetune(args.data, args.policy, args.out, cfg, lr_scale=args.lr_scale, epochs=args.epochs,
+                   device=rt.torch_device)
+    print(json.dumps({k: out[k] for k in ("finetuned_from", "data", "frames", "lr_scale", "onnx_max_abs_diff")},
+                     indent=2))
     return 0
 
 

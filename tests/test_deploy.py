@@ -331,3 +331,52 @@ def test_killing_the_policy_process_makes_the_vehicle_brake_and_hold(tmp_path, r
     assert max(float(np.linalg.norm(o.vel_mps)) for _, o in after) < 0.1  # braked
     assert np.ptp(np.array([o.pos_m for _, o in after]), axis=0).max() < 0.05  # and holds
     assert [r["outcome"] for r in reports] == ["aborted"]  # no collision: the flight was stopped by the test
+
+
+@pytest.mark.skipif(not SHIPPED.is_dir(), reason="no shipped policy")
+def test_record_then_finetune_exports_a_working_policy(tmp_path, rt):
+    from cmrl_ti.deploy.launch import free_port
+    from cmrl_ti.deploy.nodes import run_record
+    from cmrl_ti.deploy.transport import Node
+    from cmrl_ti.policy import load_policy, read_manifest
+    from cmrl_ti.represent.dataset import load_dataset
+    from cmrl_ti.train.finetune import finetune
+
+    cfg = Config()
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    stop = threading.Event()
+
+    def publish() -> None:  # a "real" vehicle: two short flights of noisy 640 x 480 frames
+        time.sleep(1.0)
+        pub = Node("cam", "uav0", connect=[ep])
+        time.sleep(0.5)
+        rng = np.random.default_rng(0)
+        for goal_id in (0, 1):
+            pub.publish("goal", m.Goal(pub.header("goal"), goal_id, (0.0, 29.0, 3.0)))
+            for k in range(25):
+                pub.publish("odom", m.Odometry(pub.header("odom"), (0.0, 1.0 + 0.1 * k, 3.0), (0.0, 1.0, 0.0),
+                                               (0.0, 0.0, math.pi / 2), (0.0, 0.0, 0.0)))
+                mm = rng.integers(500, 9000, (480, 640)).astype(np.uint16)
+                mm[rng.random((480, 640)) < 0.05] = 0
+                pub.publish("depth", m.DepthFrame(pub.header("depth"), 640, 480, mm.tobytes()))
+                time.sleep(0.03)
+            time.sleep(1.2)  # a gap between flights
+        time.sleep(1.0)
+        pub.close()
+        stop.set()
+
+    thread = threading.Thread(target=publish)
+    thread.start()
+    manifest = run_record(cfg, tmp_path / "real", listen=[ep], stop=stop, log=lambda s: None)
+    thread.join(30)
+    assert manifest["episodes"] == 2 and 40 <= manifest["frames"] <= 50
+    ds = load_dataset(tmp_path / "real")
+    assert ds.raw_m.shape[1:] == (64, 64) and (ds.raw_m == 0).mean() < 0.05
+    out = finetune(tmp_path / "real", SHIPPED, tmp_path / "cmrl-ft", cfg, epochs=1, progress=False)
+    assert out["onnx_max_abs_diff"] <= 1e-4
+    ft = read_manifest(tmp_path / "cmrl-ft")
+    assert ft["training"]["finetuned_from"] == str(SHIPPED)
+    assert (tmp_path / "cmrl-ft" / "actor.pt").read_bytes() == (SHIPPED / "actor.pt").read_bytes()  # actor frozen
+    assert (tmp_path / "cmrl-ft" / "encoder" / "encoder.pt").read_bytes() != (SHIPPED / "encoder" / "encoder.pt").read_bytes()
+    pol = load_policy(str(tmp_path / "cmrl-ft"), cfg)
+    assert pol(torch.full((1, 64, 64), 5.0), torch.zeros(1, 14)).shape == (1, 4)

@@ -267,3 +267,80 @@ def run_hil(cfg: Config, scene, flights: list[tuple[Sequence[float], Sequence[fl
         out.mkdir(parents=True, exist_ok=True)
         (out / "flights.json").write_text(json.dumps(reports, indent=1) + "\n")
     return reports
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Recorder
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def run_record(cfg: Config, out_dir: str | Path, *, vehicle: str = "uav0", duration_s: float | None = None,
+               max_gap_s: float = 1.0, stop: threading.Event | None = None, log: Callable[[str], None] = print,
+               **net: Any) -> dict[str, Any]:
+    """Record received depth + odometry (+ goal, commands) as a representation dataset (``represent/dataset.py``).
+
+    Each depth frame becomes one sample: depth adapted to the profile (the policy's preprocessing), its CA
+    image, ``s_t`` from the newest odometry and goal, and the newest command (normalised to [-1, 1]). A new
+    goal id, or a gap of more than ``max_gap_s`` between frames, ends the episode. Frames before the first
+    goal or odometry are skipped. Stops after ``duration_s`` or on ``stop`` / Ctrl-C; returns the manifest.
+    """
+    import torch
+
+    from ..policy import camera_signature
+    from ..represent.collision_aware import CollisionAwareProcessor
+    from ..represent.dataset import DatasetWriter
+    from ..task.navigation import state_vector
+    from .depth import adapt_depth_mm
+
+    ca = CollisionAwareProcessor(cfg.camera, cfg.represent.ca, "cpu")
+    writer = DatasetWriter(out_dir, manifest_extra={"camera": camera_signature(cfg.camera), "policy": "recorded",
+                                                    "collect": {"source": f"zenoh cmrl/{vehicle}"}})
+    node = Node("record", vehicle, **net)
+    lock = threading.Lock()
+    latest: dict[str, Any] = {"odom": None, "goal": None, "cmd": None}
+    frames: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]] = []
+    lim = cfg.dynamics.accel_limit_mps2
+    scale = np.array([lim[0], lim[1], lim[2], cfg.dynamics.yaw_rate_limit_radps])
+
+    def on_depth(frame: messages.DepthFrame, t_ns: int) -> None:
+        with lock:
+            o, g, c = latest["odom"], latest["goal"], latest["cmd"]
+            if o is None or g is None:
+                return
+            t = (lambda v: torch.tensor([v], dtype=torch.float32))
+            s = state_vector(t(o.pos_m), t(o.vel_mps), t(o.euler_rad), t(o.omega_radps), t(g.pos_m), cfg.reward)
+            a = np.zeros(4) if c is None else np.array([*c.acc_mps2, c.yaw_rate_radps]) / scale
+            frames.append((g.goal_id, t_ns, adapt_depth_mm(messages.depth_mm_array(frame), cfg.camera),
+                           s[0].numpy(), a.astype(np.float32)))
+
+    for topic in ("odom", "goal", "cmd"):
+        node.subscribe(topic, lambda msg, t, topic=topic: latest.__setitem__(topic, msg))
+    node.subscribe("depth", on_depth)
+
+    def flush_episodes(final: bool) -> None:
+        with lock:
+            if not frames:
+                return
+            cut = [i for i in range(1, len(frames)) if frames[i][0] != frames[i - 1][0]
+                   or (frames[i][1] - frames[i - 1][1]) * 1e-9 > max_gap_s]
+            bounds = [0, *cut] + ([len(frames)] if final else [])
+            episodes = [frames[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+            del frames[:bounds[-1]]
+        for ep in episodes:
+            raw = np.stack([f[2] for f in ep])
+            writer.add_episode(raw, ca(torch.from_numpy(raw)).numpy(), np.stack([f[3] for f in ep]),
+                               np.stack([f[4] for f in ep]), scene_seed=0)
+            log(f"record: episode of {len(ep)} frames (goal {ep[0][0]})")
+
+    t0 = time.monotonic()
+    try:
+        while (stop is None or not stop.is_set()) and (duration_s is None or time.monotonic() - t0 < duration_s):
+            time.sleep(0.5)
+            flush_episodes(final=False)
+            node.tick()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.close()
+    flush_episodes(final=True)
+    return writer.close()

@@ -190,7 +190,8 @@ def _image_grid(vae: VAE, raw: torch.Tensor, tgt: torch.Tensor, idx: torch.Tenso
 
 def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_range_m: float, cfg: VAEConfig,
               out_dir: str | Path, *, device: torch.device | str = "cpu", seed: int = 0, progress: bool = True,
-              log_images_every: int = 1, meta_extra: dict[str, Any] | None = None) -> dict[str, Any]:
+              log_images_every: int = 1, meta_extra: dict[str, Any] | None = None,
+              init_state_dict: dict[str, torch.Tensor] | None = None) -> dict[str, Any]:
     """Fit the VAE: raw depth in, ``target_m`` (CA or raw) reconstructed; writes ``out_dir/vae.pt``.
 
     Args:
@@ -205,6 +206,7 @@ def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_
         progress: Show a rich progress bar.
         log_images_every: Epochs between TensorBoard image grids (0: none).
         meta_extra: Merged into the checkpoint's ``meta`` (e.g. ``{"target": "ca"}``).
+        init_state_dict: Start from these weights instead of a fresh initialisation (fine-tuning).
 
     Returns:
         Metrics: ``best_val_loss``, ``best_epoch``, ``val_recon``, ``val_kl``, ``val_recon_mse_m2`` (per-pixel
@@ -224,7 +226,10 @@ def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_
             **(meta_extra or {})}
     best: dict[str, Any] = {"loss": float("inf"), "epoch": -1}
     with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, _progress(progress) as bar:
-        vae = VAE(h, w, cfg.latent_dim).to(device)
+        vae = VAE(h, w, cfg.latent_dim)
+        if init_state_dict is not None:
+            vae.load_state_dict(init_state_dict)
+        vae = vae.to(device)
         meta.update(channels=list(vae.channels), layout=vae.layout)
         opt = torch.optim.Adam(vae.parameters(), lr=cfg.learning_rate)
         # Halve the rate well before early stopping gives up (release: halve on plateau).
@@ -303,14 +308,15 @@ def _memory_batch(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tens
 def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, step: np.ndarray,
                  vae_path: str | Path, max_range_m: float, cfg: MemoryConfig, out_dir: str | Path, *,
                  device: torch.device | str = "cpu", seed: int = 0, progress: bool = True,
-                 val_fraction: float = 0.1) -> dict[str, Any]:
+                 val_fraction: float = 0.1, init_state_dict: dict[str, torch.Tensor] | None = None) -> dict[str, Any]:
     """Fit the LSTM memory on the frozen VAE: writes ``out_dir/memory.pt``.
 
     Every frame is encoded once to its VAE mean (and once mirrored, for the flip augmentation, applied to a
     whole window at a time); windows come from :func:`cut_windows`; the loss is :func:`memory_loss` with the
     frozen decoder. Arguments as :func:`train_vae`, plus ``step`` (N,) (step of each frame within its episode)
     and ``vae_path`` (the ``vae.pt`` to build on; its resolution and range must match the data). Pass the
-    VAE's ``val_fraction`` and ``seed`` to hold out the same episodes as the VAE did.
+    VAE's ``val_fraction`` and ``seed`` to hold out the same episodes as the VAE did. ``init_state_dict``
+    starts from existing LSTM weights (fine-tuning).
 
     Returns:
         Metrics: ``best_val_loss``, ``best_epoch``, ``val_past``, ``val_now`` (summed squared error per frame,
@@ -340,7 +346,10 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
             "vae_sha256": sha256_file(vae_path), "vae_meta": vmeta}
     best: dict[str, Any] = {"loss": float("inf"), "epoch": -1, "past": float("nan"), "now": float("nan")}
     with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, _progress(progress) as bar:
-        model = Memory(vae.latent_dim, cfg.hidden_dim).to(device)
+        model = Memory(vae.latent_dim, cfg.hidden_dim)
+        if init_state_dict is not None:
+            model.load_state_dict(init_state_dict)
+        model = model.to(device)
         opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, cfg.patience // 3))
         task = bar.add_task("LSTM", total=cfg.max_epochs, info="")
