@@ -38,6 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--frames", type=int, default=500, help="frames for the inference timing")
     d.add_argument("--loopback-frames", type=int, default=200, help="frames over loopback (10 Hz; 0 skips)")
     d.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="policy node's engine")
+    d.add_argument("--hil-scenes", type=int, default=0,
+                   help="also fly this many nominal layouts in simulation and in HIL and compare (real time)")
+    d.add_argument("--out", default="out/bench-deploy", help="folder for the HIL comparison's scenes and logs")
     d.set_defaults(func=run_deploy)
 
 
@@ -142,7 +145,7 @@ def run_encoder(args: argparse.Namespace) -> int:
 
 def run_deploy(args: argparse.Namespace) -> int:
     from cmrl_ti import runtime
-    from cmrl_ti.deploy.bench import bench_inference, bench_loopback
+    from cmrl_ti.deploy.bench import bench_hil, bench_inference, bench_loopback
     from cmrl_ti.policy import read_manifest
 
     read_manifest(args.policy)
@@ -153,5 +156,8 @@ def run_deploy(args: argparse.Namespace) -> int:
         passthrough = [a for o in args.overrides for a in ("--set", o)]
         out["loopback"] = bench_loopback(args.policy, cfg, frames=args.loopback_frames, runtime=args.runtime,
                                          config_args=passthrough)
+    if args.hil_scenes > 0:
+        out["hil"] = bench_hil(args.policy, cfg, args.out, scenes=args.hil_scenes,
+                               config_args=[a for o in args.overrides for a in ("--set", o)])
     print_json(out)
     return 0

@@ -33,8 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     sh = dsub.add_parser("shaper", parents=parents, help="10 Hz commands -> 100 Hz ruckig setpoints, watchdog")
     sh.set_defaults(func=run_shaper)
     hil = dsub.add_parser("hil", parents=parents, help="the simulator as the vehicle")
-    hil.add_argument("--scene", required=True, help="scene file (cmrl scene generate)")
-    hil.add_argument("--flights", type=int, default=1, help="flights (the scene's own start/goal first)")
+    hil.add_argument("--scene", required=True, action="append", help="scene file (repeatable: flights in each)")
+    hil.add_argument("--flights", type=int, default=1, help="flights per scene (the scene's own start/goal first)")
     hil.add_argument("--seed", type=int, default=0, help="seed of the extra flights' endpoints")
     hil.add_argument("--out", default=None, help="folder for flights.json")
     hil.set_defaults(func=run_hil)
@@ -44,8 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     rec.set_defaults(func=run_record)
     run = dsub.add_parser("run", parents=[config_options()], help="all three nodes on loopback; flight outcomes")
     run.add_argument("--policy", required=True, help="policy folder")
-    run.add_argument("--scene", required=True, help="scene file")
-    run.add_argument("--flights", type=int, default=1, help="flights")
+    run.add_argument("--scene", required=True, action="append", help="scene file (repeatable)")
+    run.add_argument("--flights", type=int, default=1, help="flights per scene")
     run.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="policy node's engine")
     run.add_argument("--vehicle", default="uav0", help="vehicle name")
     run.add_argument("--out", default="out/deploy", help="logs and flights.json (default out/deploy)")
@@ -79,11 +79,14 @@ def run_shaper(args: argparse.Namespace) -> int:
     return 0
 
 
-def _flights(scene, cfg, count: int, seed: int):
+def _flights(scenes, cfg, count: int, seed: int):
     from cmrl_ti.evaluate.protocol import plan_for_scene
 
-    plan = plan_for_scene(scene, cfg, flights=count, seed=seed)
-    return [(plan.start_m[i].tolist(), plan.goal_m[i].tolist()) for i in range(plan.size)]
+    out = []
+    for k, scene in enumerate(scenes):
+        plan = plan_for_scene(scene, cfg, flights=count, seed=seed)
+        out += [(plan.start_m[i].tolist(), plan.goal_m[i].tolist(), k) for i in range(plan.size)]
+    return out
 
 
 def run_hil(args: argparse.Namespace) -> int:
@@ -94,9 +97,9 @@ def run_hil(args: argparse.Namespace) -> int:
     if args.flights < 1:
         raise CommandError("--flights must be >= 1")
     cfg = build_config(args)
-    scene = Scene.load(args.scene)
+    scenes = [Scene.load(s) for s in args.scene]
     runtime.init("cpu", cpu_threads=args.threads or 1)
-    reports = node(cfg, scene, _flights(scene, cfg, args.flights, args.seed), vehicle=args.vehicle,
+    reports = node(cfg, scenes, _flights(scenes, cfg, args.flights, args.seed), vehicle=args.vehicle,
                    out_dir=args.out, log=_log, **_net(args))
     ok = sum(r["outcome"] == "arrive" for r in reports)
     _log(f"hil: {ok}/{len(reports)} flights reached the goal")
@@ -122,7 +125,8 @@ def run_all(args: argparse.Namespace) -> int:
     if args.flights < 1:
         raise CommandError("--flights must be >= 1")
     read_manifest(args.policy)
-    Scene.load(args.scene)
+    for s in args.scene:
+        Scene.load(s)
     build_config(args)  # validate overrides before starting anything
     passthrough = [a for o in args.overrides for a in ("--set", o)]
     if args.config:

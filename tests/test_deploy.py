@@ -380,3 +380,13 @@ def test_record_then_finetune_exports_a_working_policy(tmp_path, rt):
     assert (tmp_path / "cmrl-ft" / "encoder" / "encoder.pt").read_bytes() != (SHIPPED / "encoder" / "encoder.pt").read_bytes()
     pol = load_policy(str(tmp_path / "cmrl-ft"), cfg)
     assert pol(torch.full((1, 64, 64), 5.0), torch.zeros(1, 14)).shape == (1, 4)
+
+
+def test_shipped_secure_link_config_parses_and_defaults_stay_on_loopback():
+    from cmrl_ti.deploy.transport import loopback_config
+
+    conf = loopback_config(config_file=ROOT / "assets" / "zenoh" / "secure-link.json5")
+    assert conf.get_json("access_control/default_permission") == '"deny"'
+    default = loopback_config(listen=["tcp/127.0.0.1:7447"])
+    assert default.get_json("scouting/multicast/enabled") == "false"
+    assert default.get_json("listen/endpoints") == '["tcp/127.0.0.1:7447"]'

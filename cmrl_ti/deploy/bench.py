@@ -99,3 +99,38 @@ def bench_loopback(policy_dir: str, cfg: Config, frames: int = 200, runtime: str
     if len(latencies) < frames // 2:
         raise RuntimeError(f"only {len(latencies)} commands came back for {frames} frames")
     return {"runtime": runtime, "frames_sent": frames + 5, "commands": len(latencies), **_stats(latencies[5:])}
+
+
+def bench_hil(policy_dir: str, cfg: Config, out_dir, scenes: int = 20, seed: int = 0,
+              config_args: list[str] | None = None) -> dict[str, Any]:
+    """Success of the same ``scenes`` nominal layouts (own start and goal) in simulation and in HIL."""
+    from pathlib import Path
+
+    from ..evaluate.flights import fly
+    from ..policy import load_policy
+    from ..sim.scene import derive_seed, generate_scene
+    from ..sim.scene_batch import pack_scenes
+    from ..sim.world import World
+    from .launch import launch
+
+    out = Path(out_dir)
+    (out / "scenes").mkdir(parents=True, exist_ok=True)
+    layouts = [generate_scene(cfg.scene.preset, cfg.scene.resolved_radius_m, derive_seed(seed, "hil-bench", i),
+                              arena=cfg.arena, body_radius_m=cfg.airframe.body_radius_m) for i in range(scenes)]
+    files = []
+    for i, sc in enumerate(layouts):
+        files.append(out / "scenes" / f"scene-{i:02d}.json")
+        sc.save(files[-1])
+    world = World(cfg, pack_scenes(layouts), num_envs=scenes)
+    rec = fly(world, load_policy(policy_dir, cfg), scene_ids=torch.arange(scenes),
+              start_m=torch.tensor([s.start_m for s in layouts], dtype=torch.float32),
+              goal_m=torch.tensor([s.goal_m for s in layouts], dtype=torch.float32))
+    sim = [o == "arrive" for o in rec.outcome]
+    t0 = time.perf_counter()
+    reports = launch(policy_dir, [str(f) for f in files], out / "hil", flights=1, config_args=config_args or [],
+                     timeout_s=scenes * cfg.episode.max_episode_s + 300)
+    hil = [r["outcome"] == "arrive" for r in reports]
+    return {"scenes": scenes, "sim_success_rate": float(np.mean(sim)), "hil_success_rate": float(np.mean(hil)),
+            "difference": float(np.mean(hil) - np.mean(sim)), "hil_wall_s": time.perf_counter() - t0,
+            "sim_outcomes": list(rec.outcome), "hil_outcomes": [r["outcome"] for r in reports],
+            "hil_depth_to_command_ms_p99": float(np.max([r["depth_to_command_ms_p99"] for r in reports]))}

@@ -47,11 +47,13 @@ def stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
             proc.wait()
 
 
-def launch(policy: str, scene: str, out_dir: str | Path, *, flights: int = 1, vehicle: str = "uav0",
+def launch(policy: str, scene: str | Sequence[str], out_dir: str | Path, *, flights: int = 1, vehicle: str = "uav0",
            config_args: Sequence[str] = (), runtime: str = "torch", timeout_s: float = 900.0) -> list[dict[str, Any]]:
     """Run the three nodes; returns the vehicle's flight reports (``flights.json``)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    scenes = [scene] if isinstance(scene, (str, Path)) else list(scene)
+    scene_args = [a for s in scenes for a in ("--scene", str(s))]
     # A full mesh on loopback: every node listens on its own port and connects to the ones started before
     # it (zenoh peers do not route for each other).
     ports = {name: free_port() for name in ("hil", "shaper", "policy")}
@@ -60,7 +62,7 @@ def launch(policy: str, scene: str, out_dir: str | Path, *, flights: int = 1, ve
     base = [sys.executable, "-m", "cmrl_ti.cli.main", "deploy"]
     common = ["--vehicle", vehicle, *config_args]
     specs = {
-        "hil": [*base, "hil", "--scene", scene, "--flights", str(flights), "--out", str(out),
+        "hil": [*base, "hil", *scene_args, "--flights", str(flights), "--out", str(out),
                 "--listen", ep["hil"], *common],
         "shaper": [*base, "shaper", "--listen", ep["shaper"], "--connect", ep["hil"], *common],
         "policy": [*base, "policy", "--policy", policy, "--runtime", runtime, "--listen", ep["policy"],

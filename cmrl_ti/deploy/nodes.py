@@ -159,11 +159,14 @@ def run_shaper(cfg: Config, *, vehicle: str = "uav0", stop: threading.Event | No
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def run_hil(cfg: Config, scene, flights: list[tuple[Sequence[float], Sequence[float]]], *, vehicle: str = "uav0",
+def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
             out_dir: str | Path | None = None, wait_for: Sequence[str] = ("policy", "shaper"),
             wait_timeout_s: float = 60.0, stop: threading.Event | None = None,
             log: Callable[[str], None] = print, **net: Any) -> list[dict[str, Any]]:
-    """Fly ``flights`` (start, goal) in ``scene`` with the simulator as the vehicle; returns one report a flight.
+    """Fly ``flights`` with the simulator as the vehicle; returns one report a flight.
+
+    ``scenes`` is a scene or a list of them; each flight is ``(start, goal)`` (first scene) or
+    ``(start, goal, scene_index)``.
 
     Waits until the ``wait_for`` nodes publish a status, then for each flight: reset, publish odometry for
     0.3 s, publish the goal, then step at 100 Hz on the newest setpoint of this flight (hold without one),
@@ -171,7 +174,7 @@ def run_hil(cfg: Config, scene, flights: list[tuple[Sequence[float], Sequence[fl
     """
     from .vehicle import SimVehicle
 
-    sim = SimVehicle(cfg, scene)
+    sim = SimVehicle(cfg, scenes)
     node = Node("hil", vehicle, **net)
     lock = threading.Lock()
     latest: dict[str, Any] = {"setpoint": None}
@@ -205,10 +208,12 @@ def run_hil(cfg: Config, scene, flights: list[tuple[Sequence[float], Sequence[fl
     max_steps = int(round(cfg.episode.max_episode_s * cfg.deploy.setpoint_hz))
     reports: list[dict[str, Any]] = []
     try:
-        for goal_id, (start, goal) in enumerate(flights):
+        for goal_id, flight in enumerate(flights):
             if stop is not None and stop.is_set():
                 break
-            sim.reset(start, goal)
+            start, goal = flight[0], flight[1]
+            scene_index = int(flight[2]) if len(flight) > 2 else 0
+            sim.reset(start, goal, scene_index)
             with lock:
                 latencies.clear()
             goal_msg = lambda: messages.Goal(node.header("goal"), goal_id, tuple(float(g) for g in goal))  # noqa: E731
@@ -254,7 +259,7 @@ def run_hil(cfg: Config, scene, flights: list[tuple[Sequence[float], Sequence[fl
                                                          state["path"]))
             with lock:
                 lat = list(latencies)
-            reports.append({"flight": goal_id, "outcome": outcome, "time_s": time_s, "path_m": state["path"],
+            reports.append({"flight": goal_id, "scene": scene_index, "outcome": outcome, "time_s": time_s, "path_m": state["path"],
                             "start_m": list(map(float, start)), "goal_m": list(map(float, goal)),
                             "depth_to_command_ms_p50": _percentile(lat, 50),
                             "depth_to_command_ms_p99": _percentile(lat, 99), "commands": len(lat),

@@ -37,19 +37,21 @@ def hil_config(cfg: Config) -> Config:
 
 
 class SimVehicle:
-    """One drone in ``scene`` (see the module docstring)."""
+    """One drone in one of ``scenes`` at a time (see the module docstring)."""
 
-    def __init__(self, cfg: Config, scene: Scene, device: torch.device | str = "cpu") -> None:
+    def __init__(self, cfg: Config, scenes: Scene | list[Scene], device: torch.device | str = "cpu") -> None:
         self.cfg = hil_config(cfg)
-        self.world = World(self.cfg, pack_scenes([scene], device), num_envs=1, device=device)
+        scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
+        self.world = World(self.cfg, pack_scenes(scenes, device), num_envs=1, device=device)
         lim = cfg.dynamics.accel_limit_mps2
         self.scale = np.array([lim[0], lim[1], lim[2], cfg.dynamics.yaw_rate_limit_radps])
         self.hold: np.ndarray | None = None
 
-    def reset(self, start_m, goal_m) -> None:
-        """Place the drone at rest at ``start_m`` facing ``goal_m``."""
+    def reset(self, start_m, goal_m, scene_index: int = 0) -> None:
+        """Place the drone at rest at ``start_m`` facing ``goal_m`` in scene ``scene_index``."""
         w = self.world
-        w.reset(start_m=torch.tensor([start_m], dtype=torch.float32), goal_m=torch.tensor([goal_m], dtype=torch.float32))
+        w.reset(scene_ids=torch.tensor([scene_index]), start_m=torch.tensor([start_m], dtype=torch.float32),
+                goal_m=torch.tensor([goal_m], dtype=torch.float32))
         self.hold = np.array(start_m, np.float64)
 
     @property
