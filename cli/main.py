@@ -12,10 +12,10 @@ import sys
 
 from cmrl_ti.config import ConfigError
 
-from . import cmd_bench, cmd_ca, cmd_dataset, cmd_demo, cmd_deploy, cmd_eval, cmd_plot, cmd_render, cmd_scene, cmd_train
+from . import cmd_bench, cmd_ca, cmd_dashboard, cmd_dataset, cmd_demo, cmd_deploy, cmd_eval, cmd_plot, cmd_render, cmd_scene, cmd_train
 from .common import CommandError
 
-COMMANDS = (cmd_demo, cmd_train, cmd_eval, cmd_deploy, cmd_plot, cmd_scene, cmd_render, cmd_ca, cmd_dataset, cmd_bench)
+COMMANDS = (cmd_demo, cmd_train, cmd_eval, cmd_deploy, cmd_dashboard, cmd_plot, cmd_scene, cmd_render, cmd_ca, cmd_dataset, cmd_bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

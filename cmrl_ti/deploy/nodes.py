@@ -5,7 +5,7 @@ its core (``controller.PolicyCore``, ``shaping.Shaper``, ``vehicle.SimVehicle``)
 publishes a status heartbeat once a second, and returns on ``stop`` (Ctrl-C in the CLI).
 
 Topics (under ``cmrl/<vehicle>/``): the vehicle publishes ``depth`` (10 Hz), ``odom`` (100 Hz), ``goal`` (1 Hz
-and on every new flight) and ``report`` (end of each flight); the policy node publishes ``cmd`` (one per depth
+and on every new flight) ``report`` (end of each flight) and ``scene`` (the scene file's JSON, with the goal); the policy node publishes ``cmd`` (one per depth
 frame); the shaper publishes ``setpoint`` (100 Hz). Every node publishes ``status/<node>``.
 """
 
@@ -204,6 +204,7 @@ def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
             raise TimeoutError(f"nodes {sorted(set(wait_for) - seen)} did not come up in {wait_timeout_s:.0f} s")
         node.publish_status()
         time.sleep(0.1)
+    scene_json = [sc.to_json_text().encode() for sc in (scenes if isinstance(scenes, (list, tuple)) else [scenes])]
     render_every = max(1, int(round(cfg.deploy.setpoint_hz / cfg.dynamics.control_hz)))
     max_steps = int(round(cfg.episode.max_episode_s * cfg.deploy.setpoint_hz))
     reports: list[dict[str, Any]] = []
@@ -225,6 +226,7 @@ def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
                 k = state["k"]
                 if k == settle or (k > settle and k % int(cfg.deploy.setpoint_hz) == 0):
                     node.publish("goal", goal_msg())
+                    node.publish_bytes("scene", scene_json[scene_index])
                 with lock:
                     sp = latest["setpoint"]
                 sp = sp if (k > settle and sp is not None and sp.goal_id == goal_id and sp.mode != "idle") else None

@@ -95,6 +95,17 @@ class Node:
             self._pubs[topic] = self.session.declare_publisher(key(self.vehicle, topic))
         self._pubs[topic].put(messages.encode(msg))
 
+    def publish_bytes(self, topic: str, payload: bytes) -> None:
+        """Publish raw bytes on ``topic`` (the scene file on ``scene``)."""
+        if topic not in self._pubs:
+            self._pubs[topic] = self.session.declare_publisher(key(self.vehicle, topic))
+        self._pubs[topic].put(payload)
+
+    def subscribe_bytes(self, topic: str, handler: Callable[[bytes, int], None]) -> None:
+        """Call ``handler(payload, receive_time_ns)`` for every sample on ``topic`` (no decoding)."""
+        self._subs.append(self.session.declare_subscriber(
+            key(self.vehicle, topic), lambda sample: handler(sample.payload.to_bytes(), time.time_ns())))
+
     def header(self, topic: str) -> messages.Header:
         """The next header of ``topic`` (sequence numbers per topic)."""
         seq = self._seq[topic]

@@ -129,8 +129,11 @@ class Pipeline:
 
     def _check_run_folder(self) -> dict[str, Any]:
         """Refuse to resume a run folder made with another variant or configuration."""
-        # Deployment settings do not change what training produces.
-        cfg_hash = _hash({k: v for k, v in to_dict(self.cfg).items() if k != "deploy"})
+        # Deployment settings do not change what training produces, and the final stage's iteration budget
+        # may grow (the run then continues from its checkpoint).
+        d = {k: v for k, v in to_dict(self.cfg).items() if k != "deploy"}
+        d["train"] = {**d["train"], "final": {k: v for k, v in d["train"]["final"].items() if k != "max_iterations"}}
+        cfg_hash = _hash(d)
         if self.run_file.is_file():
             run = json.loads(self.run_file.read_text())
             if run["variant"] != self.variant or run["config_hash"] != cfg_hash:
@@ -303,7 +306,8 @@ class Pipeline:
         folder = self.out_dir / "final"
         if redo and folder.exists():
             shutil.rmtree(folder)
-        if (done := read_stage(folder)) is not None:
+        done = read_stage(folder)
+        if done is not None and (done["iterations"] >= self.cfg.train.final.max_iterations or done["stopped_early"]):
             return {**done, "skipped": True}
         encoder = FrozenEncoder.load(self.out_dir / "encoder", camera=self.cfg.camera, variant=self.variant,
                                      device=self.device)

@@ -1,0 +1,153 @@
+"""The dashboard: HTTP page, viser websocket (scene + a GUI message), busy port, and a headless browser."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import subprocess
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from cmrl_ti.config import Config
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _messages(frame: bytes) -> list[dict]:
+    """Decode one server -> client viser frame (sizes, zstd msgpack, binary buffers)."""
+    import zstandard
+
+    raw_size = int.from_bytes(frame[:8], "little")
+    comp_size = int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + comp_size], max_output_size=raw_size)
+    return list(msgspec.msgpack.decode(inner)["messages"])
+
+
+def _run_with_client(dash, client, timeout_s: float = 60.0):
+    """Run the dashboard loop on this (Taichi's) thread while ``client(dash)`` runs on another."""
+    result: dict = {}
+
+    def target():
+        try:
+            result["value"] = client(dash)
+        except BaseException as exc:  # noqa: BLE001 - re-raised on the test thread
+            result["error"] = exc
+        finally:
+            dash.stop()
+
+    t = threading.Thread(target=target)
+    t.start()
+    dash.run(duration_s=timeout_s)
+    t.join(10)
+    if "error" in result:
+        raise result["error"]
+    return result.get("value")
+
+
+@pytest.fixture
+def dash(rt):
+    from cmrl_ti.dashboard.app import Dashboard, make_settings
+
+    d = Dashboard(Config(), make_settings("nominal", 1, "baseline/reactive", 4), port=_free_port())
+    yield d
+    d.server.stop()
+
+
+def test_page_is_served_and_websocket_gets_the_scene_and_a_gui_message_regenerates_it(dash):
+    import viser
+    from websockets.sync.client import connect
+
+    def client(d):
+        html = urllib.request.urlopen(f"http://127.0.0.1:{d.port}/", timeout=10)
+        assert html.status == 200 and b"<html" in html.read().lower()
+        seen: list[dict] = []
+        with connect(f"ws://127.0.0.1:{d.port}", subprotocols=[f"viser-v{viser.__version__}"],
+                     max_size=None, open_timeout=10) as ws:
+            deadline = time.time() + 20
+            while time.time() < deadline and not any(m.get("name") == "/cylinders" for m in seen):
+                seen += _messages(ws.recv(timeout=10))
+            cyl = next(m for m in seen if m.get("name") == "/cylinders")
+            assert cyl["type"] == "BatchedMeshesMessage"
+            assert any(m.get("name") == "/drones" for m in seen)
+            preset = next(m for m in seen if m.get("type") == "GuiDropdownMessage" and m["props"]["label"] == "preset")
+            # viser counts a client as connected once it reports its camera, as the browser does first.
+            ws.send(msgspec.msgpack.encode({"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0),
+                                            "position": (0.0, -10.0, 10.0), "fov": 1.0, "near": 0.01, "far": 1000.0,
+                                            "image_height": 600, "image_width": 800, "look_at": (0.0, 15.0, 0.0),
+                                            "up_direction": (0.0, 0.0, 1.0)}))
+            version = d.scene_version
+            ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": preset["uuid"],
+                                            "updates": {"value": "ultra-small"}}))
+            deadline = time.time() + 20
+            while time.time() < deadline and d.scene_version == version:
+                time.sleep(0.05)
+            assert d.sim.scene.preset == "ultra-small" and d.scene_version > version
+            later: list[dict] = []
+            deadline = time.time() + 10
+            while time.time() < deadline and not any(m.get("name") == "/cylinders" for m in later):
+                later += _messages(ws.recv(timeout=10))
+            return next(m for m in later if m.get("name") == "/cylinders")
+
+    new_cyl = _run_with_client(dash, client)
+    assert new_cyl is not None
+    assert dash.sim.scene.num_cylinders > 50  # ultra-small garages hold many thin poles (nominal: ~30)
+
+
+def test_busy_port_is_an_error_naming_it(rt):
+    from cmrl_ti.dashboard.app import Dashboard, make_settings
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        with pytest.raises(OSError, match=f"port {port}"):
+            Dashboard(Config(), make_settings("nominal", 0, "baseline/reactive", 2), port=port)
+
+
+def test_panels_show_encoder_reconstructions_for_a_memory_policy(rt):
+    from cmrl_ti.dashboard.live import LiveSim, Settings
+
+    shipped = Path(__file__).resolve().parents[1] / "policies" / "cmrl"
+    if not shipped.is_dir():
+        pytest.skip("no shipped policy")
+    sim = LiveSim(Config(), Settings(preset="nominal", policy=str(shipped), drones=3))
+    for _ in range(12):
+        sim.step()
+    p = sim.panels()
+    for img in (p.raw_m, p.ca_m, p.vae_m, p.past_m, p.now_m):
+        assert img.shape == (64, 64) and np.isfinite(img).all()
+    assert not np.allclose(p.past_m, p.now_m)
+    assert len(sim.actions) == 12 and sim.counters.flights >= 0
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (make test installs it)")
+def test_headless_chromium_screenshot_shows_a_non_blank_3d_canvas(dash, tmp_path):
+    shot = tmp_path / "page.png"
+
+    def client(d):
+        time.sleep(1.0)
+        subprocess.run([CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu-sandbox", "--use-angle=swiftshader",
+                        "--enable-unsafe-swiftshader", "--window-size=1280,800", "--virtual-time-budget=15000",
+                        "--hide-scrollbars", f"--screenshot={shot}", f"http://127.0.0.1:{d.port}/"],
+                       check=True, timeout=120, capture_output=True)
+
+    _run_with_client(dash, client, timeout_s=150)
+    from PIL import Image
+
+    img = np.asarray(Image.open(shot).convert("RGB")).astype(np.int16)
+    canvas = img[100:700, 50:850]  # the 3-D view (the GUI panel sits on the right)
+    assert canvas.std() > 8, "the 3-D canvas is blank"
+    assert len(np.unique(canvas.reshape(-1, 3), axis=0)) > 50
