@@ -1,4 +1,5 @@
-# Two entry points (README quickstart): `make demo` runs the main job, `make test` the test suite.
+# Two entry points (README quickstart): `make demo` runs the main job (quick evaluation of the shipped CMRL
+# policy), `make test` the test suite.
 # Both create or reuse .venv/ and install what they need; a stamp skips the install when nothing changed.
 PYTHON ?= python3
 VENV := .venv
@@ -17,7 +18,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/cmrl demo --out out/demo
+	$(VENV)/bin/cmrl eval --policy policies/cmrl --protocol quick --out out/quick-cmrl
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q

@@ -42,6 +42,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also fly this many nominal layouts in simulation and in HIL and compare (real time)")
     d.add_argument("--out", default="out/bench-deploy", help="folder for the HIL comparison's scenes and logs")
     d.set_defaults(func=run_deploy)
+    b = bsub.add_parser("dashboard", parents=[config_options()], help="dashboard update rate with N drones",
+                        description="Run the dashboard loop (simulation + scene and panel updates) for a while, "
+                                    "optionally with a headless Chromium showing the page, and report the "
+                                    "achieved display rate and frame times.")
+    b.add_argument("--drones", type=int, default=16, help="drones (default 16)")
+    b.add_argument("--policy", default=None, help="policy (default policies/cmrl if shipped, else the baseline)")
+    b.add_argument("--seconds", type=float, default=20.0, help="duration (default 20)")
+    b.add_argument("--browser", action="store_true", help="keep a headless Chromium connected during the run")
+    b.set_defaults(func=run_dashboard)
 
 
 def _sync() -> None:
@@ -160,4 +169,59 @@ def run_deploy(args: argparse.Namespace) -> int:
         out["hil"] = bench_hil(args.policy, cfg, args.out, scenes=args.hil_scenes,
                                config_args=[a for o in args.overrides for a in ("--set", o)])
     print_json(out)
+    return 0
+
+
+def run_dashboard(args: argparse.Namespace) -> int:
+    import shutil
+    import socket
+    import subprocess
+    import threading
+    from pathlib import Path
+
+    import numpy as np
+
+    from cmrl_ti import runtime
+    from cmrl_ti.dashboard.app import Dashboard, make_settings
+
+    cfg = build_config(args)
+    policy = args.policy or ("policies/cmrl" if Path("policies/cmrl/manifest.json").is_file() else "baseline/reactive")
+    runtime.init(args.device, cpu_threads=args.threads)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    dash = Dashboard(cfg, make_settings("mixed", 0, policy, args.drones), port=port)
+    frame_ms: list[float] = []
+    last = [time.perf_counter()]
+
+    def on_frame(d) -> None:
+        now = time.perf_counter()
+        frame_ms.append(1e3 * (now - last[0]))
+        last[0] = now
+
+    browser = None
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if args.browser:
+        if chromium is None:
+            raise SystemExit("cmrl: error: --browser needs Debian's chromium")
+
+        def open_page() -> None:
+            nonlocal browser
+            time.sleep(1.0)
+            browser = subprocess.Popen([chromium, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
+                                        "--enable-unsafe-swiftshader", "--window-size=1280,800",
+                                        "--remote-debugging-port=0", f"http://127.0.0.1:{port}/"],
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+        threading.Thread(target=open_page, daemon=True).start()
+    try:
+        dash.run(duration_s=args.seconds, on_frame=on_frame)
+    finally:
+        if browser is not None:
+            browser.kill()
+    ms = np.array(frame_ms[5:])
+    print_json({"drones": args.drones, "policy": policy, "seconds": args.seconds, "browser": bool(args.browser),
+                "target_hz": dash.rate_hz, "achieved_hz": float(1e3 / ms.mean()), "frame_ms_p50": float(np.percentile(ms, 50)),
+                "frame_ms_p99": float(np.percentile(ms, 99)), "sim_time_s": dash.sim.sim_time_s,
+                "flights": dash.sim.counters.flights})
     return 0
