@@ -151,3 +151,42 @@ def test_headless_chromium_screenshot_shows_a_non_blank_3d_canvas(dash, tmp_path
     canvas = img[100:700, 50:850]  # the 3-D view (the GUI panel sits on the right)
     assert canvas.std() > 8, "the 3-D canvas is blank"
     assert len(np.unique(canvas.reshape(-1, 3), axis=0)) > 50
+
+
+def test_attach_mode_shows_a_vehicle_from_zenoh(rt):
+    from conftest import make_scene
+
+    from cmrl_ti.dashboard.attach import AttachView
+    from cmrl_ti.deploy import messages as m
+    from cmrl_ti.deploy.transport import Node
+
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    view = AttachView(Config(), "uav7", port=_free_port(), listen=[ep])
+    scene = make_scene([[1.0, 10.0, 0.5]])
+
+    def vehicle():
+        pub = Node("hil", "uav7", connect=[ep])
+        try:
+            time.sleep(1.0)
+            for k in range(20):
+                pub.publish("odom", m.Odometry(pub.header("odom"), (0.0, 1.0 + 0.2 * k, 3.0), (0.0, 2.0, 0.0),
+                                               (0.0, 0.0, 1.57), (0.0, 0.0, 0.0)))
+                pub.publish("depth", m.depth_frame(np.full((64, 64), 4.0), k, 1))
+                pub.publish("goal", m.Goal(pub.header("goal"), 0, (0.0, 29.0, 3.0)))
+                pub.publish_bytes("scene", scene.to_json_text().encode())
+                pub.publish("status/hil", m.Status(pub.header("status"), "hil", "flight 0", 100.0, 0.0, {}, ""))
+                pub.publish_bytes("odom", b"garbage")  # rejected by the decoder, never shown
+                time.sleep(0.1)
+            time.sleep(0.5)
+        finally:
+            pub.close()
+            view._stop.set()
+
+    t = threading.Thread(target=vehicle)
+    t.start()
+    view.run(duration_s=30)
+    t.join(10)
+    assert view.latest["odom"] is not None and view.latest["odom"].pos_m[1] > 4.0
+    assert view._scene_drawn is not None and len(view.trail) > 5
+    assert "**hil** flight 0" in view.g_status.content
+    assert view.node.rejected["decode"] > 0
