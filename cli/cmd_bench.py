@@ -42,6 +42,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also fly this many nominal layouts in simulation and in HIL and compare (real time)")
     d.add_argument("--out", default="out/bench-deploy", help="folder for the HIL comparison's scenes and logs")
     d.set_defaults(func=run_deploy)
+    t = bsub.add_parser("train", parents=[config_options()], help="end-to-end PPO env-steps/s (sim + encoder + update)",
+                        description="PPO iterations on the real environment with the CMRL encoder (VAE mean + "
+                                    "LSTM; random frozen weights cost the same as trained ones): rsl-rl's own "
+                                    "steps/s figure (collection + update), no evaluations.")
+    t.add_argument("--iterations", type=int, default=10, help="timed iterations (default 10, after 2 warm-up)")
+    t.add_argument("--variant", choices=("cmrl", "carl"), default="cmrl", help="encoder with or without the LSTM")
+    t.set_defaults(func=run_train)
     b = bsub.add_parser("dashboard", parents=[config_options()], help="dashboard update rate with N drones",
                         description="Run the dashboard loop (simulation + scene and panel updates) for a while, "
                                     "optionally with a headless Chromium showing the page, and report the "
@@ -224,4 +231,35 @@ def run_dashboard(args: argparse.Namespace) -> int:
                 "target_hz": dash.rate_hz, "achieved_hz": float(1e3 / ms.mean()), "frame_ms_p50": float(np.percentile(ms, 50)),
                 "frame_ms_p99": float(np.percentile(ms, 99)), "sim_time_s": dash.sim.sim_time_s,
                 "flights": dash.sim.counters.flights})
+    return 0
+
+
+def run_train(args: argparse.Namespace) -> int:
+    import tempfile
+    from dataclasses import replace
+
+    import numpy as np
+
+    from cmrl_ti import runtime
+    from cmrl_ti.represent.encoder import FrozenEncoder
+    from cmrl_ti.sim.scene import generate_pool
+    from cmrl_ti.sim.scene_batch import pack_scenes
+    from cmrl_ti.train.ppo import PPOTrainer
+
+    cfg = build_config(args)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
+    cam = cfg.camera
+    enc = FrozenEncoder.random(cam.height_px, cam.width_px, cam.max_range_m, seed=0, device=rt.torch_device)
+    if args.variant == "carl":
+        enc = FrozenEncoder(enc.vae, None, variant="carl", max_range_m=cam.max_range_m, device=rt.torch_device)
+    pool = pack_scenes(generate_pool(cfg, cfg.scene.pool_size, cfg.seed), rt.torch_device)
+    stage = replace(cfg.train.final, max_iterations=args.iterations + 2, checkpoint_every=10 ** 6)
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = PPOTrainer(cfg, stage, pool, enc, tmp, device=rt.torch_device, eval_plan=None)
+        trainer.run()
+    fps = np.array(trainer.fps[2:])
+    print_json({"variant": args.variant, "num_envs": trainer.env.num_envs, "steps_per_iteration":
+                trainer.steps_per_iteration, "iterations": int(fps.size), "threads": rt.cpu_threads,
+                "env_steps_per_s_mean": float(fps.mean()), "env_steps_per_s_min": float(fps.min()),
+                "s_per_iteration": float(trainer.steps_per_iteration / fps.mean()), "platform": platform.processor()})
     return 0
