@@ -89,6 +89,7 @@ def test_exported_folder_has_manifest_and_flies(cmrl_run, rt):
     assert manifest["kind"] == "actor" and manifest["variant"] == "cmrl" and manifest["profile"] == "cpu"
     assert set(manifest["stage_wall_s"]) == {"initial", "collect", "represent", "final"}
     assert manifest["seed"] == 0 and manifest["machine"]["cpu_count"] >= 1 and "git_revision" in manifest
+    assert set(manifest["stage_git_revisions"]) >= {"run", "initial", "collect", "represent", "final"}
     assert manifest["onnx_check"]["onnx_max_abs_diff"] <= 1e-4
     assert {"policy.onnx", "encoder/encoder.pt", "actor.pt", "config.yaml", "curve.csv"} <= set(manifest["files"])
     assert sum(f.stat().st_size for f in folder.rglob("*") if f.is_file()) < 5e6

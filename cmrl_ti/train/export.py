@@ -6,8 +6,9 @@ A policy folder (``policies/<variant>/``) holds what evaluation, the dashboard a
 - ``actor.pt`` + ``actor.json``: the actor (observation normaliser + MLP), with a content hash;
 - ``policy.onnx``: depth + state (+ LSTM state) -> action (+ new LSTM state), for onnxruntime at deployment;
 - ``config.yaml``: the full configuration of the run; ``curve.csv``: the training curve;
-- ``manifest.json``: sha256 of every file, variant, profile, git revision, seed, the wall-clock time of every
-  stage, the machine, the final evaluation and the ONNX check (``cmrl_ti/policy.py`` verifies it on load).
+- ``manifest.json``: sha256 of every file, variant, profile, git revision (of the run and of each stage), seed,
+  the wall-clock time of every stage, the machine, the final evaluation and the ONNX check
+  (``cmrl_ti/policy.py`` verifies it on load).
 
 ONNX graph (batch dimension ``B`` dynamic): inputs ``depth_m`` (B, H, W) metres, ``state`` (B, 14) and, for the
 memory variants, ``h`` and ``c`` (1, B, hidden) (zeros at an episode start); outputs ``action`` (B, 4) in
@@ -63,10 +64,18 @@ class OnnxPolicy(nn.Module):
         return (action, *out)
 
 
-def _git_revision() -> str | None:
+def git_revision() -> str | None:
+    """The source tree's git commit (None outside a checkout); ``+dirty`` when tracked files changed."""
+    rev = _git("rev-parse", "HEAD")
+    if rev and _git("status", "--porcelain", "--untracked-files=no"):
+        rev += "+dirty"
+    return rev
+
+
+def _git(*args: str) -> str | None:
     try:
         here = Path(__file__).resolve().parent
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+        return subprocess.run(["git", *args], cwd=here, capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
@@ -151,7 +160,8 @@ def export_onnx(path: str | Path, encoder: FrozenEncoder, actor: Actor) -> None:
 
 
 def export_policy(out_dir: str | Path, encoder: FrozenEncoder, actor: Actor, cfg: Config, *, variant: str,
-                  curve: str | Path, stage_wall_s: dict[str, float], summary: dict[str, Any]) -> dict[str, Any]:
+                  curve: str | Path, stage_wall_s: dict[str, float], summary: dict[str, Any],
+                  git_revisions: dict[str, str | None] | None = None) -> dict[str, Any]:
     """Write the policy folder ``out_dir`` (replacing it whole, never half-written). Returns the ONNX check."""
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -175,7 +185,9 @@ def export_policy(out_dir: str | Path, encoder: FrozenEncoder, actor: Actor, cfg
         write_manifest(tmp, name=variant, kind="actor", camera=cfg.camera, files=list(FILES),
                        params={"encoder": "encoder", "actor": "actor.pt", "actor_config": "actor.json",
                                "onnx": ONNX_FILE},
-                       variant=variant, profile=cfg.camera.profile, git_revision=_git_revision(), seed=cfg.seed,
+                       variant=variant, profile=cfg.camera.profile,
+                       git_revision=(git_revisions or {}).get("run") or git_revision(),
+                       stage_git_revisions=git_revisions or {}, seed=cfg.seed,
                        stage_wall_s=stage_wall_s, machine=machine(), training=summary, onnx_check=report)
         old = out_dir.with_name(f".{out_dir.name}.old")
         if out_dir.exists():

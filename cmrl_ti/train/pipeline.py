@@ -81,6 +81,9 @@ def read_stage(folder: Path) -> dict[str, Any] | None:
 
 
 def _finish(folder: Path, info: dict[str, Any]) -> dict[str, Any]:
+    from .export import git_revision
+
+    info = {"git_revision": git_revision(), **info}
     atomic_write_text(folder / STAGE_FILE, json.dumps(info, indent=2, sort_keys=True, default=float) + "\n")
     return info
 
@@ -142,7 +145,9 @@ class Pipeline:
             return run
         self.out_dir.mkdir(parents=True, exist_ok=True)
         save_yaml(self.cfg, self.out_dir / "config.yaml")
-        run = {"variant": self.variant, "config_hash": cfg_hash, "stages": {}}
+        from .export import git_revision
+
+        run = {"variant": self.variant, "config_hash": cfg_hash, "git_revision": git_revision(), "stages": {}}
         atomic_write_text(self.run_file, json.dumps(run, indent=2) + "\n")
         return run
 
@@ -175,10 +180,14 @@ class Pipeline:
             raise ValueError(f"--from-stage must be one of {', '.join(STAGES)}, got {from_stage!r}")
         run = self._check_run_folder()
         redo = set(STAGES[STAGES.index(from_stage):]) if from_stage else set()
+        from .export import git_revision
+
         for stage in STAGES:
             t0 = time.perf_counter()
+            rev = git_revision()
             info = getattr(self, f"_stage_{stage}")(stage in redo)
             info.setdefault("wall_s", time.perf_counter() - t0)
+            info.setdefault("git_revision", rev)  # a shared stage keeps the revision it was trained with
             self._record(run, stage, info)
         return run
 
@@ -328,8 +337,10 @@ class Pipeline:
         encoder = FrozenEncoder.load(self.out_dir / "encoder", camera=self.cfg.camera, variant=self.variant)
         actor = Actor.load(folder / "actor.pt", folder / "actor.json")
         timings = {s: float(run["stages"][s]["wall_s"]) for s in STAGES if s in run["stages"]}
+        revisions = {s: run["stages"][s].get("git_revision") for s in STAGES if s in run["stages"]}
         report = export_policy(self.export_dir, encoder, actor, self.cfg, variant=self.variant,
                                curve=self.out_dir / "curve.csv", stage_wall_s=timings,
+                               git_revisions={"run": run.get("git_revision"), **revisions},
                                summary={k: v for k, v in run["stages"]["final"].items() if k != "skipped"})
         self.log(f"exported {self.export_dir} (ONNX max |torch - onnx| = {report['onnx_max_abs_diff']:.2e})")
         return {**report, "wall_s": time.perf_counter() - t0}
