@@ -143,5 +143,14 @@ train:
     eval_every: 25
     checkpoint_every: 10
   eval_seed: 10000
+deploy:
+  max_speed_mps: 4.0
+  max_jerk_mps3: 40.0
+  max_yaw_accel_radps2: 2.0
+  max_yaw_jerk_radps3: 10.0
+  setpoint_hz: 100.0
+  command_timeout_s: 0.3
+  stale_depth_s: 0.3
+  stale_odom_s: 0.2
 num_envs: 512
 seed: 0
