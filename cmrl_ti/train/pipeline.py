@@ -187,7 +187,8 @@ class Pipeline:
             rev = git_revision()
             info = getattr(self, f"_stage_{stage}")(stage in redo)
             info.setdefault("wall_s", time.perf_counter() - t0)
-            info.setdefault("git_revision", rev)  # a shared stage keeps the revision it was trained with
+            if not info.get("skipped"):  # a skipped stage reports what it was made with (its stage.json)
+                info.setdefault("git_revision", rev)
             self._record(run, stage, info)
         return run
 
@@ -270,7 +271,7 @@ class Pipeline:
         from ..represent.dataset import load_dataset
         from ..represent.training import train_memory, train_vae
 
-        info: dict[str, Any] = {"wall_s": 0.0}
+        info: dict[str, Any] = {}
         cfg = self.cfg
         ds = None
         names = [f"vae-{self.target}"] + ([f"lstm-{self.target}"] if self.uses_memory else [])
@@ -301,7 +302,9 @@ class Pipeline:
                 self.log(f"{name}: held-out loss {metrics['best_val_loss']:.2f} after {metrics['epochs']} epochs "
                          f"({metrics['wall_s'] / 60:.1f} min)")
                 info[name] = _finish(folder, metrics)
-            info["wall_s"] += 0.0 if info[name].get("skipped") else info[name]["wall_s"]
+        info["wall_s"] = sum(float(info[n]["wall_s"]) for n in names)  # what the artifacts took, shared or not
+        info["skipped"] = all(info[n].get("skipped") for n in names)
+        info["git_revision"] = ",".join(dict.fromkeys(str(info[n].get("git_revision")) for n in names))
         self.encoder().save(self.out_dir / "encoder")
         return info
 
