@@ -37,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--policy", default="policies/cmrl", help="policy folder (default policies/cmrl)")
     d.add_argument("--frames", type=int, default=500, help="frames for the inference timing")
     d.add_argument("--loopback-frames", type=int, default=200, help="frames over loopback (10 Hz; 0 skips)")
-    d.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="policy node's engine")
+    d.add_argument("--runtime", choices=("torch", "onnx"), default="onnx", help="policy node's engine")
     d.add_argument("--hil-scenes", type=int, default=0,
                    help="also fly this many nominal layouts in simulation and in HIL and compare (real time)")
     d.add_argument("--out", default="out/bench-deploy", help="folder for the HIL comparison's scenes and logs")

@@ -28,7 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parents = [config_options(), _net_options()]
     pol = dsub.add_parser("policy", parents=parents, help="companion-computer node: depth + odometry -> commands")
     pol.add_argument("--policy", required=True, help="policy folder, e.g. policies/cmrl")
-    pol.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="inference engine")
+    pol.add_argument("--runtime", choices=("torch", "onnx"), default="onnx",
+                     help="inference engine: onnxruntime on policy.onnx (default) or the torch modules evaluation uses")
     pol.set_defaults(func=run_policy)
     sh = dsub.add_parser("shaper", parents=parents, help="10 Hz commands -> 100 Hz ruckig setpoints, watchdog")
     sh.set_defaults(func=run_shaper)
@@ -46,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--policy", required=True, help="policy folder")
     run.add_argument("--scene", required=True, action="append", help="scene file (repeatable)")
     run.add_argument("--flights", type=int, default=1, help="flights per scene")
-    run.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="policy node's engine")
+    run.add_argument("--runtime", choices=("torch", "onnx"), default="onnx", help="policy node's engine (default onnx)")
     run.add_argument("--vehicle", default="uav0", help="vehicle name")
     run.add_argument("--out", default="out/deploy", help="logs and flights.json (default out/deploy)")
     run.set_defaults(func=run_all)

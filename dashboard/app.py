@@ -30,6 +30,8 @@ from cmrl_ti.viz import depth_to_rgb
 from .live import LiveSim, Settings
 
 PANEL_PX = 160
+PANEL_EVERY = 4
+"""Display frames between updates of the selected drone's panels (5 Hz at 20 Hz)."""
 SPEED_MAX_MPS = 4.0
 
 
@@ -48,12 +50,18 @@ def policy_choices(root: str | Path = "policies") -> list[str]:
     return ["baseline/reactive", *found]
 
 
+_SPEED_LUT: np.ndarray | None = None
+
+
 def speed_colors(speed: np.ndarray) -> np.ndarray:
     """Speed (m/s) -> RGB uint8 (blue slow, red fast; the evaluation figures' scale, 0-4 m/s)."""
-    import matplotlib
+    global _SPEED_LUT
+    if _SPEED_LUT is None:  # matplotlib's colormap call is slow per frame: look up a 256-entry table
+        import matplotlib
 
-    rgba = matplotlib.colormaps["turbo"](np.clip(np.asarray(speed) / SPEED_MAX_MPS, 0, 1))
-    return (rgba[..., :3] * 255).astype(np.uint8)
+        _SPEED_LUT = (matplotlib.colormaps["turbo"](np.linspace(0, 1, 256))[:, :3] * 255).astype(np.uint8)
+    idx = (np.clip(np.asarray(speed) / SPEED_MAX_MPS, 0, 1) * 255).astype(np.int64)
+    return _SPEED_LUT[idx]
 
 
 def _quat_from_euler(euler: np.ndarray) -> np.ndarray:
@@ -295,7 +303,7 @@ class Dashboard:
                 last = now
                 with self.server.atomic():
                     self._draw_drones()
-                    if self.frames % 2 == 0:
+                    if self.frames % PANEL_EVERY == 0:
                         self._update_panels()
                 self.frames += 1
                 ticks.append(now)

@@ -48,7 +48,7 @@ def stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
 
 
 def launch(policy: str, scene: str | Sequence[str], out_dir: str | Path, *, flights: int = 1, vehicle: str = "uav0",
-           config_args: Sequence[str] = (), runtime: str = "torch", timeout_s: float = 900.0) -> list[dict[str, Any]]:
+           config_args: Sequence[str] = (), runtime: str = "onnx", timeout_s: float = 900.0) -> list[dict[str, Any]]:
     """Run the three nodes; returns the vehicle's flight reports (``flights.json``)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -34,7 +34,7 @@ def _percentile(values: Sequence[float], q: float) -> float:
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def run_policy(policy_spec: str, cfg: Config, *, vehicle: str = "uav0", runtime: str = "torch",
+def run_policy(policy_spec: str, cfg: Config, *, vehicle: str = "uav0", runtime: str = "onnx",
                stop: threading.Event | None = None, log: Callable[[str], None] = print, **net: Any) -> None:
     """Subscribe depth / odometry / goal, command once per depth frame, stop commanding when inputs go stale."""
     from .controller import PolicyCore, load_controller

@@ -92,13 +92,13 @@ class Node:
     def publish(self, topic: str, msg: messages.Message) -> None:
         """Publish an encoded message on ``topic``."""
         if topic not in self._pubs:
-            self._pubs[topic] = self.session.declare_publisher(key(self.vehicle, topic))
+            self._pubs[topic] = self.session.declare_publisher(key(self.vehicle, topic), express=True)
         self._pubs[topic].put(messages.encode(msg))
 
     def publish_bytes(self, topic: str, payload: bytes) -> None:
         """Publish raw bytes on ``topic`` (the scene file on ``scene``)."""
         if topic not in self._pubs:
-            self._pubs[topic] = self.session.declare_publisher(key(self.vehicle, topic))
+            self._pubs[topic] = self.session.declare_publisher(key(self.vehicle, topic), express=True)
         self._pubs[topic].put(payload)
 
     def subscribe_bytes(self, topic: str, handler: Callable[[bytes, int], None]) -> None:
