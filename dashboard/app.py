@@ -127,6 +127,8 @@ class Dashboard:
         self._stop = threading.Event()
         self.frames = 0
         self.scene_version = 0
+        self._ends: np.ndarray | None = None
+        self._drawn_step = -1
         self.policies = policies or policy_choices()
         if settings.policy not in self.policies:
             self.policies = [settings.policy, *self.policies]
@@ -216,8 +218,11 @@ class Dashboard:
         wxyz = _quat_from_euler(st["euler"])
         s.add_batched_axes("/drones", batched_wxyzs=wxyz, batched_positions=st["pos"], axes_length=0.6,
                            axes_radius=0.04)
-        s.add_point_cloud("/starts", st["start"], colors=(40, 200, 40), point_size=0.3, point_shape="circle")
-        s.add_point_cloud("/goals", st["goal"], colors=(230, 40, 40), point_size=0.3, point_shape="circle")
+        ends = np.concatenate([st["start"], st["goal"]])
+        if full or self._ends is None or not np.array_equal(ends, self._ends):  # they change only on restarts
+            s.add_point_cloud("/starts", st["start"], colors=(40, 200, 40), point_size=0.3, point_shape="circle")
+            s.add_point_cloud("/goals", st["goal"], colors=(230, 40, 40), point_size=0.3, point_shape="circle")
+            self._ends = ends
         segs, cols = [], []
         for trail in sim.trails:
             if len(trail) >= 2:
@@ -287,7 +292,7 @@ class Dashboard:
         ``speed`` x real time."""
         period = 1.0 / self.rate_hz
         debt = 0.0
-        t0 = last = time.monotonic()
+        t0 = last = next_t = time.monotonic()
         ticks: list[float] = []
         self.measured_hz = 0.0
         try:
@@ -302,7 +307,9 @@ class Dashboard:
                         debt -= dt
                 last = now
                 with self.server.atomic():
-                    self._draw_drones()
+                    if self.sim.total_steps != self._drawn_step:  # nothing moved: nothing to resend
+                        self._draw_drones()
+                        self._drawn_step = self.sim.total_steps
                     if self.frames % PANEL_EVERY == 0:
                         self._update_panels()
                 self.frames += 1
@@ -311,7 +318,10 @@ class Dashboard:
                 self.measured_hz = float(len(ticks))
                 if on_frame is not None:
                     on_frame(self)
-                time.sleep(max(0.0, period - (time.monotonic() - now)))
+                # Deadline schedule: a slow frame (a simulation step plus the panels) is made up by the next
+                # ones instead of lowering the rate; more than a frame behind, it starts over from now.
+                next_t = max(next_t + period, time.monotonic() - period)
+                time.sleep(max(0.0, next_t - time.monotonic()))
         finally:
             self.server.stop()
 

@@ -96,6 +96,7 @@ class LiveSim:
         self.actions = deque(maxlen=HISTORY)
         self.speeds = deque(maxlen=HISTORY)
         self.sim_time_s = 0.0
+        self.total_steps = getattr(self, "total_steps", 0) + 1  # changes on every rebuild and step
         self._depth = self.world.render().clone()
         self._record()
 
@@ -115,6 +116,7 @@ class LiveSim:
         actions = self.policy(depth, state)
         event = w.step(actions)
         self.steps += 1
+        self.total_steps += 1
         self.sim_time_s += self.cfg.dynamics.dt_s
         sel = self.selected
         self.actions.append(actions[sel].detach().cpu().numpy().copy())
