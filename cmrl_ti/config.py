@@ -468,9 +468,11 @@ class DeployConfig:
     max_jerk_mps3: float = 40.0
     """Jerk limit (each axis) of the shaped setpoints: a 4 m/s^2 step in 0.1 s, as fast as the training
     dynamics' 0.1 s acceleration lag."""
-    max_yaw_accel_radps2: float = 2.0
-    """Yaw acceleration limit of the shaped setpoints."""
-    max_yaw_jerk_radps3: float = 10.0
+    max_yaw_accel_radps2: float = 12.0
+    """Yaw acceleration limit of the shaped setpoints: the full 0.6 rad/s yaw rate in 0.05 s. The policy was
+    trained with yaw-rate commands that act at once; 2 rad/s^2 and 10 rad/s^3 dropped HIL success on 20
+    nominal layouts from 0.95 to 0.75 (synchronous test of the deployed chain)."""
+    max_yaw_jerk_radps3: float = 500.0
     """Yaw jerk limit of the shaped setpoints."""
     setpoint_hz: float = 100.0
     """Shaper output and vehicle (HIL) rate."""
