@@ -319,8 +319,8 @@ class Dashboard:
                 if on_frame is not None:
                     on_frame(self)
                 # Deadline schedule: a slow frame (a simulation step plus the panels) is made up by the next
-                # ones instead of lowering the rate; more than a frame behind, it starts over from now.
-                next_t = max(next_t + period, time.monotonic() - period)
+                # ones instead of lowering the rate; more than 5 frames behind, it starts over from now.
+                next_t = max(next_t + period, time.monotonic() - 5 * period)
                 time.sleep(max(0.0, next_t - time.monotonic()))
         finally:
             self.server.stop()

@@ -148,8 +148,9 @@ def test_headless_chromium_screenshot_shows_a_non_blank_3d_canvas(dash, tmp_path
     from PIL import Image
 
     img = np.asarray(Image.open(shot).convert("RGB")).astype(np.int16)
-    canvas = img[100:700, 50:850]  # the 3-D view (the GUI panel sits on the right)
-    assert canvas.std() > 8, "the 3-D canvas is blank"
+    canvas = img[160:780, 0:900]  # the 3-D view, below the WebGL notice (the GUI panel sits on the right)
+    drawn = (np.abs(canvas - 255).max(-1) > 30).mean()  # the page background is white
+    assert drawn > 0.02, f"the 3-D canvas is blank ({drawn:.1%} of it drawn)"
     assert len(np.unique(canvas.reshape(-1, 3), axis=0)) > 50
 
 
