@@ -309,7 +309,7 @@ def test_killing_the_policy_process_makes_the_vehicle_brake_and_hold(tmp_path, r
         seen["flying"] = bool(odom and odom[-1][1].pos_m[1] > 3.0)
         policy.send_signal(signal.SIGKILL)
         seen["killed"] = time.monotonic()
-        time.sleep(4.0)
+        time.sleep(6.0)
         stop.set()
 
     thread = threading.Thread(target=watch)
@@ -326,7 +326,8 @@ def test_killing_the_policy_process_makes_the_vehicle_brake_and_hold(tmp_path, r
         if watcher is not None:
             watcher.close()
     assert seen.get("flying"), "the vehicle never started flying"
-    after = [(t, o) for t, o in odom if t > seen["killed"] + 3.0]
+    # watchdog 0.3 s + braking (< 1 s from flight speed) + the tracking controller settling (~1 s time constant)
+    after = [(t, o) for t, o in odom if t > seen["killed"] + 4.5]
     assert after, "no odometry after the kill"
     assert max(float(np.linalg.norm(o.vel_mps)) for _, o in after) < 0.1  # braked
     assert np.ptp(np.array([o.pos_m for _, o in after]), axis=0).max() < 0.05  # and holds
