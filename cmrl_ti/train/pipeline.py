@@ -192,11 +192,12 @@ class Pipeline:
             self._record(run, stage, info)
         return run
 
-    def _ppo(self, stage_cfg, encoder: FrozenEncoder, folder: Path, label: str) -> dict[str, Any]:
+    def _ppo(self, stage_cfg, encoder: FrozenEncoder, folder: Path, label: str,
+             curve_path: Path | None = None) -> dict[str, Any]:
         from .ppo import PPOTrainer
 
         trainer = PPOTrainer(self.cfg, stage_cfg, self.pool(), encoder, folder, device=self.device,
-                             seed=self.cfg.seed, eval_plan=self.eval_plan())
+                             seed=self.cfg.seed, eval_plan=self.eval_plan(), curve_path=curve_path)
         if trainer.iteration:
             self.log(f"{label}: resuming from iteration {trainer.iteration}")
         with _progress(self.progress) as bar:
@@ -323,10 +324,10 @@ class Pipeline:
             return {**done, "skipped": True}
         encoder = FrozenEncoder.load(self.out_dir / "encoder", camera=self.cfg.camera, variant=self.variant,
                                      device=self.device)
-        summary = self._ppo(self.cfg.train.final, encoder, folder, f"stage 4/5 final policy ({self.variant})")
+        summary = self._ppo(self.cfg.train.final, encoder, folder, f"stage 4/5 final policy ({self.variant})",
+                            curve_path=self.out_dir / "curve.csv")  # kept current while training runs
         actor = summary.pop("actor")
         actor.save(folder / "actor.pt", folder / "actor.json")
-        shutil.copyfile(folder / "curve.csv", self.out_dir / "curve.csv")
         self.log(f"final policy: {summary['iterations']} iterations, eval success {summary['final_success_mean']:.2f}"
                  f" ({summary['wall_s'] / 60:.1f} min)")
         return _finish(folder, summary)

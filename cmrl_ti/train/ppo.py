@@ -79,17 +79,19 @@ class PPOTrainer:
         seed: Seed of network initialisation, sampling and environment randomisation.
         eval_plan: Flights of the periodic evaluation (``None``: no evaluation).
         num_envs: Override of ``cfg.num_envs`` (rank-local count under torchrun).
+        curve_path: Where else to keep ``curve.csv`` up to date (the run folder's, ``runs/NAME/curve.csv``).
     """
 
     def __init__(self, cfg: Config, stage: PolicyStageConfig, scenes: SceneBatch, encoder: FrozenEncoder,
                  out_dir: str | Path, *, device: torch.device | str = "cpu", seed: int = 0,
-                 eval_plan=None, num_envs: int | None = None) -> None:
+                 eval_plan=None, num_envs: int | None = None, curve_path: str | Path | None = None) -> None:
         from rsl_rl.runners import OnPolicyRunner
 
         self.cfg, self.stage, self.device = cfg, stage, torch.device(device)
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.eval_plan = eval_plan
+        self.curve_path = Path(curve_path) if curve_path is not None else None
         self.seed = seed
         seed_everything(seed)
         self.encoder = encoder
@@ -134,6 +136,8 @@ class PPOTrainer:
                      "wall_s": self.wall_s, "stopped": self.stopped, "rng": _rng_state(),
                      "world_rng": self.env.world.generator.get_state()}, self.checkpoint_path)
         write_curve(self.curve, self.out_dir / CURVE)
+        if self.curve_path is not None:
+            write_curve(self.curve, self.curve_path)
 
     # ------------------------------------------------------------------------------------------------------------------
     def actor(self) -> Actor:
