@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         settings = make_settings(args.preset, args.seed, first, args.drones, args.radius)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    rt = runtime.init(args.device, cpu_threads=args.threads)
+    runtime.init(args.device, cpu_threads=args.threads)
     choices = list(dict.fromkeys([*policies, *policy_choices()]))
     try:
         dash = Dashboard(cfg, settings, host=args.host, port=args.port, policies=choices, rate_hz=args.rate)
@@ -64,6 +64,5 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     print(f"dashboard: http://{args.host}:{dash.port} ({settings.drones} drones, {settings.policy}, "
           f"{settings.preset}; Ctrl-C stops)", flush=True)
-    del rt
     dash.run(args.duration)
     return 0

@@ -86,6 +86,19 @@ def _cylinder_mesh(segments: int = 24) -> tuple[np.ndarray, np.ndarray]:
     return verts, np.array(faces, np.uint32)
 
 
+def add_cylinders(scene_api, cylinders_m: np.ndarray, height_m: float) -> None:
+    """Every ``[x, y, r]`` cylinder (floor to ``height_m``) as one batched mesh at ``/cylinders``."""
+    c = np.asarray(cylinders_m).reshape(-1, 3)
+    if not len(c):
+        scene_api.remove_by_name("/cylinders")
+        return
+    verts, faces = _cylinder_mesh()
+    scene_api.add_batched_meshes_simple(
+        "/cylinders", verts, faces, batched_wxyzs=np.tile([1.0, 0, 0, 0], (len(c), 1)),
+        batched_positions=np.c_[c[:, :2], np.zeros(len(c))],
+        batched_scales=np.c_[c[:, 2], c[:, 2], np.full(len(c), height_m)], batched_colors=(170, 150, 120))
+
+
 def _panel(depth_m: np.ndarray | None, max_range_m: float) -> np.ndarray:
     """A depth image as an (H, W, 3) uint8 panel of ``PANEL_PX`` rows (grey where there is none)."""
     import cv2
@@ -199,16 +212,7 @@ class Dashboard:
         s.add_line_segments("/room", corners[np.array(edges)], (120, 120, 120), thickness=0.05)
         s.add_grid("/floor", width=hi[0] - lo[0], height=hi[1] - lo[1], position=((lo[0] + hi[0]) / 2,
                    (lo[1] + hi[1]) / 2, 0.0), cell_size=1.0)
-        cyl = sc.cylinders_m
-        verts, faces = _cylinder_mesh()
-        height = hi[2] - lo[2]
-        if len(cyl):
-            s.add_batched_meshes_simple(
-                "/cylinders", verts, faces, batched_wxyzs=np.tile([1.0, 0, 0, 0], (len(cyl), 1)),
-                batched_positions=np.c_[cyl[:, :2], np.zeros(len(cyl))],
-                batched_scales=np.c_[cyl[:, 2], cyl[:, 2], np.full(len(cyl), height)], batched_colors=(170, 150, 120))
-        else:
-            s.remove_by_name("/cylinders") if hasattr(s, "remove_by_name") else None
+        add_cylinders(s, sc.cylinders_m, hi[2] - lo[2])
         self.scene_version += 1
         self._draw_drones(full=True)
 

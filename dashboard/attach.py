@@ -66,7 +66,7 @@ class AttachView:
         from cmrl_ti.sim.scene import Scene
         from cmrl_ti.viz import depth_to_rgb
 
-        from .app import _cylinder_mesh, _quat_from_euler, speed_colors
+        from .app import _quat_from_euler, add_cylinders, speed_colors
 
         with self.lock:
             lat = dict(self.latest)
@@ -79,13 +79,8 @@ class AttachView:
                 sc = Scene.from_json_dict(json.loads(lat["scene"]), source="zenoh scene")
             except (ValueError, KeyError, TypeError):
                 sc = None
-            if sc is not None and len(sc.cylinders_m):
-                verts, faces = _cylinder_mesh()
-                c = sc.cylinders_m
-                s.add_batched_meshes_simple("/cylinders", verts, faces, np.tile([1.0, 0, 0, 0], (len(c), 1)),
-                                            np.c_[c[:, :2], np.zeros(len(c))],
-                                            batched_scales=np.c_[c[:, 2], c[:, 2], np.full(len(c), sc.room_max_m[2])],
-                                            batched_colors=(170, 150, 120))
+            if sc is not None:
+                add_cylinders(s, sc.cylinders_m, sc.room_max_m[2] - sc.room_min_m[2])
             self._scene_drawn = lat["scene"]
         o = lat["odom"]
         if o is not None:

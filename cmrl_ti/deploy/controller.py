@@ -27,6 +27,14 @@ from . import messages
 from .depth import adapt_depth_mm
 
 
+def odom_state(odom: messages.Odometry, goal: messages.Goal, reward) -> torch.Tensor:
+    """``s_t`` of one vehicle from its odometry and goal, with the training code's function. Shape: (1, 14)."""
+    def t(v) -> torch.Tensor:
+        return torch.tensor([v], dtype=torch.float32)
+
+    return state_vector(t(odom.pos_m), t(odom.vel_mps), t(odom.euler_rad), t(odom.omega_radps), t(goal.pos_m), reward)
+
+
 class OnnxPolicy:
     """``policy.onnx`` of a policy folder as a batched policy (LSTM state carried between calls)."""
 
@@ -133,9 +141,7 @@ class PolicyCore:
         if reason is not None:
             return None
         depth = torch.from_numpy(adapt_depth_mm(messages.depth_mm_array(frame), self.cfg.camera))[None]
-        t = (lambda v: torch.tensor([v], dtype=torch.float32))
-        state = state_vector(t(o.pos_m), t(o.vel_mps), t(o.euler_rad), t(o.omega_radps), t(g.pos_m),
-                             self.cfg.reward)
+        state = odom_state(o, g, self.cfg.reward)
         t0 = time.perf_counter()
         action = self.policy(depth, state)[0].detach().cpu().numpy()
         self.inference_ms.append(1e3 * (time.perf_counter() - t0))

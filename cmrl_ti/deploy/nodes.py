@@ -43,7 +43,6 @@ def run_policy(policy_spec: str, cfg: Config, *, vehicle: str = "uav0", runtime:
     node = Node("policy", vehicle, **net)
     lock = threading.Lock()
     latencies: list[float] = []
-    last_reason = [""]
 
     def on_depth(frame: messages.DepthFrame, t_ns: int) -> None:
         with lock:
@@ -66,21 +65,17 @@ def run_policy(policy_spec: str, cfg: Config, *, vehicle: str = "uav0", runtime:
     node.subscribe("depth", on_depth)
     node.subscribe("odom", on_odom)
     node.subscribe("goal", on_goal)
-    next_status = [0.0]
 
     def body(now: float) -> bool:
         node.tick()
         with lock:
             reason = core.stale(time.time_ns()) or core.reason
+        if reason != node.detail:
+            log(f"policy: {reason}")
         node.mode = "commanding" if reason == "commanding" else "holding"
         node.detail = reason
         node.latency_ms = _percentile(latencies, 50)
-        if reason != last_reason[0]:
-            log(f"policy: {reason}")
-            last_reason[0] = reason
-        if now >= next_status[0]:
-            node.publish_status()
-            next_status[0] = now + 1.0
+        node.heartbeat(now)
         return True
 
     try:
@@ -123,8 +118,6 @@ def run_shaper(cfg: Config, *, vehicle: str = "uav0", stop: threading.Event | No
     node.subscribe("cmd", on_cmd)
     node.subscribe("odom", on_odom)
     node.subscribe("goal", on_goal)
-    next_status = [0.0]
-    last_mode = [""]
 
     def body(now: float) -> bool:
         node.tick()
@@ -139,13 +132,8 @@ def run_shaper(cfg: Config, *, vehicle: str = "uav0", stop: threading.Event | No
         node.publish("setpoint", messages.Setpoint(
             node.header("setpoint"), goal_id, sp.mode, tuple(sp.pos_m), tuple(sp.vel_mps), tuple(sp.acc_mps2),
             sp.yaw_rad, sp.yaw_rate_radps, tuple(sp.quat_wxyz), sp.thrust_n))
-        node.mode = sp.mode
-        if sp.mode != last_mode[0]:
-            log(f"shaper: {sp.mode}")
-            last_mode[0] = sp.mode
-        if now >= next_status[0]:
-            node.publish_status()
-            next_status[0] = now + 1.0
+        node.set_mode(sp.mode, log)
+        node.heartbeat(now)
         return True
 
     try:
@@ -296,7 +284,7 @@ def run_record(cfg: Config, out_dir: str | Path, *, vehicle: str = "uav0", durat
     from ..policy import camera_signature
     from ..represent.collision_aware import CollisionAwareProcessor
     from ..represent.dataset import DatasetWriter
-    from ..task.navigation import state_vector
+    from .controller import odom_state
     from .depth import adapt_depth_mm
 
     ca = CollisionAwareProcessor(cfg.camera, cfg.represent.ca, "cpu")
@@ -314,8 +302,7 @@ def run_record(cfg: Config, out_dir: str | Path, *, vehicle: str = "uav0", durat
             o, g, c = latest["odom"], latest["goal"], latest["cmd"]
             if o is None or g is None:
                 return
-            t = (lambda v: torch.tensor([v], dtype=torch.float32))
-            s = state_vector(t(o.pos_m), t(o.vel_mps), t(o.euler_rad), t(o.omega_radps), t(g.pos_m), cfg.reward)
+            s = odom_state(o, g, cfg.reward)
             a = np.zeros(4) if c is None else np.array([*c.acc_mps2, c.yaw_rate_radps]) / scale
             frames.append((g.goal_id, t_ns, adapt_depth_mm(messages.depth_mm_array(frame), cfg.camera),
                            s[0].numpy(), a.astype(np.float32)))

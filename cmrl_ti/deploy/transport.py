@@ -67,6 +67,7 @@ class Node:
         self.mode, self.detail = "starting", ""
         self._ticks: list[float] = []
         self.latency_ms = 0.0
+        self._next_status_s = 0.0
 
     def subscribe(self, topic: str, handler: Callable[[Any, int], None], kind: str | None = None) -> None:
         """Call ``handler(message, receive_time_ns)`` for every valid ``kind`` message on ``topic``; count the rest."""
@@ -118,6 +119,18 @@ class Node:
         self._ticks.append(now)
         while self._ticks and self._ticks[0] < now - 1.0:
             self._ticks.pop(0)
+
+    def set_mode(self, mode: str, log: Callable[[str], None] | None = None) -> None:
+        """Set the status mode, logging ``<node>: <mode>`` when it changes."""
+        if mode != self.mode and log is not None:
+            log(f"{self.name}: {mode}")
+        self.mode = mode
+
+    def heartbeat(self, now_s: float) -> None:
+        """Publish the status if a second has passed since the last one (monotonic ``now_s``)."""
+        if now_s >= self._next_status_s:
+            self.publish_status()
+            self._next_status_s = now_s + 1.0
 
     def publish_status(self) -> None:
         """Publish the heartbeat: mode, loop rate over the last second, latency, rejected counts."""
