@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import shutil
 import socket
-import subprocess
 import threading
 import time
 import urllib.request
@@ -13,6 +12,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
+from browser import WEBGL_PROBE
 
 from cmrl_ti.config import Config
 
@@ -133,31 +133,43 @@ def test_panels_show_encoder_reconstructions_for_a_memory_policy(rt):
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
+def _drawn_fraction(img: np.ndarray) -> float:
+    """Share of the 3-D view (below the notices, left of the GUI panel) that is not the white background."""
+    canvas = img[160:780, 0:900].astype(np.int16)
+    return float((np.abs(canvas - 255).max(-1) > 30).mean())
+
+
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (make test installs it)")
 def test_headless_chromium_screenshot_shows_a_non_blank_3d_canvas(dash, tmp_path):
-    shot = tmp_path / "page.png"
-
-    def client(d):
-        time.sleep(1.0)
-        subprocess.run([CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu-sandbox", "--use-angle=swiftshader",
-                        "--enable-unsafe-swiftshader", "--window-size=1280,800", "--virtual-time-budget=15000",
-                        "--hide-scrollbars", f"--screenshot={shot}", f"http://127.0.0.1:{d.port}/"],
-                       check=True, timeout=120, capture_output=True)
-
-    _run_with_client(dash, client, timeout_s=150)
+    from browser import Browser
     from PIL import Image
 
-    img = np.asarray(Image.open(shot).convert("RGB")).astype(np.int16)
-    canvas = img[160:780, 0:900]  # the 3-D view, below the WebGL notice (the GUI panel sits on the right)
-    drawn = (np.abs(canvas - 255).max(-1) > 30).mean()  # the page background is white
-    assert drawn > 0.02, f"the 3-D canvas is blank ({drawn:.1%} of it drawn)"
-    assert len(np.unique(canvas.reshape(-1, 3), axis=0)) > 50
+    def client(d):
+        with Browser(CHROMIUM, tmp_path / "profile") as b:
+            b.open(f"http://127.0.0.1:{d.port}/")
+            deadline, img, renderer = time.time() + 90, None, None
+            while time.time() < deadline:  # real time: a slow machine only waits longer
+                time.sleep(1.0)
+                renderer = renderer or b.evaluate(WEBGL_PROBE)
+                img = b.screenshot()
+                if _drawn_fraction(img) > 0.02:
+                    break
+            Image.fromarray(img).save(tmp_path / "page.png")
+            return img, renderer, b.stderr_tail()
+
+    img, renderer, log = _run_with_client(dash, client, timeout_s=150)
+    drawn = _drawn_fraction(img)
+    if renderer == "none" and drawn <= 0.02:  # the browser cannot draw at all here: nothing of ours to judge
+        pytest.skip(f"this chromium has no WebGL on this machine; it said:\n{log}")
+    assert drawn > 0.02, (f"the 3-D canvas is blank ({drawn:.1%} drawn; WebGL renderer: {renderer}; "
+                          f"screenshot {tmp_path / 'page.png'}); chromium said:\n{log}")
+    assert len(np.unique(img[160:780, 0:900].reshape(-1, 3), axis=0)) > 50
 
 
 def test_attach_mode_shows_a_vehicle_from_zenoh(rt):
+    from cmrl_ti.dashboard.attach import AttachView
     from conftest import make_scene
 
-    from cmrl_ti.dashboard.attach import AttachView
     from cmrl_ti.deploy import messages as m
     from cmrl_ti.deploy.transport import Node
 
