@@ -58,16 +58,26 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_pipeline(args: argparse.Namespace) -> int:
+    import torch
+
     from cmrl_ti import runtime
+    from cmrl_ti.train import distributed
     from cmrl_ti.train.pipeline import Pipeline
 
     if args.variant is None or args.out is None:
         raise CommandError("cmrl train needs --variant and --out (or a stage: cmrl train vae|lstm ...)")
     cfg = build_config(args, seed=args.seed)
+    ranks = distributed.setup(args.device)  # torchrun: join the job (and pin this rank's GPU) before CUDA starts
     rt = runtime.init(args.device, cpu_threads=args.threads)
     pipe = Pipeline(cfg, args.variant, args.out, export_dir=args.export, shared_dir=args.shared,
                     device=rt.torch_device, progress=not args.no_progress)
-    run = pipe.run(from_stage=args.from_stage)
+    try:
+        run = pipe.run(from_stage=args.from_stage)
+    finally:
+        if ranks.distributed:
+            torch.distributed.destroy_process_group()
+    if not ranks.main:
+        return 0
     final = run["stages"]["final"]
     print(json.dumps({"variant": args.variant, "out": args.out, "export": str(pipe.export_dir),
                       "wall_s": {k: v["wall_s"] for k, v in run["stages"].items()},

@@ -268,3 +268,31 @@ def test_killed_command_resumes_when_run_again(tmp_path):
     assert summary["variant"] == "vanilla"
     assert read_manifest(tmp_path / "pol")["variant"] == "vanilla"
     assert Path(tmp_path / "runs" / "v" / "curve.csv").read_text().count("\n") == 32  # header + iterations 0..30
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# torchrun: two CPU ranks (Gloo), rsl-rl's distributed PPO
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def test_torchrun_with_two_cpu_ranks_trains_one_policy(tmp_path):
+    sets = [a for s in TINY for a in ("--set", s)]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "cmrl_ti.cli.main", "train", "--variant", "vanilla", "--out", str(tmp_path / "runs" / "v"),
+           "--export", str(tmp_path / "pol"), "--threads", "1", "--no-progress", *sets]
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1"}
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, (out.stdout + out.stderr)[-3000:]
+    assert out.stdout.count('"variant": "vanilla"') == 1  # rank 0 alone reports
+    assert read_manifest(tmp_path / "pol")["variant"] == "vanilla"
+    run = json.loads((tmp_path / "runs" / "v" / "run.json").read_text())
+    assert run["world_size"] == 2
+    ckpt = torch.load(tmp_path / "runs" / "v" / "final" / "checkpoint.pt", weights_only=False)
+    assert ckpt["world_size"] == 2 and ckpt["iteration"] == 2
+    a, b = ckpt["parameter_checksums"]
+    assert a == b  # gradients were averaged: both ranks hold the same networks
+    r0, r1 = ckpt["rng_ranks"]
+    assert not torch.equal(r0["world"], r1["world"])  # ... though each rank flew its own episodes (own seed)
+    # 8 environments split 4 + 4: an iteration is still 4 steps x 8 environments
+    curve = (tmp_path / "runs" / "v" / "curve.csv").read_text().splitlines()
+    assert curve[-1].split(",")[1] == str(2 * 4 * 8)

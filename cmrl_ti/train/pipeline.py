@@ -14,6 +14,10 @@ Stages 1-3 produce artifacts that several variants share: they live under ``shar
 variants fly one dataset, and a changed setting never reuses a stale artifact. A file lock serialises
 variants that run side by side. A stage is complete when its folder holds ``stage.json``; running the same
 command again skips complete stages and resumes the PPO stages from their last checkpoint.
+
+Under ``torchrun`` (``train/distributed.py``) the two PPO stages run on every rank, environments split
+across them; rank 0 alone decides what to skip, takes the locks, collects, trains the representation,
+writes every file and exports, and the other ranks receive its results.
 """
 
 from __future__ import annotations
@@ -22,7 +26,6 @@ import contextlib
 import fcntl
 import hashlib
 import json
-import os
 import shutil
 import time
 from collections.abc import Callable, Iterator
@@ -35,6 +38,7 @@ from ..config import Config
 from ..config_io import save_yaml, to_dict
 from ..fileio import atomic_write_text
 from ..represent.encoder import VARIANTS, FrozenEncoder
+from . import distributed
 from .actor import Actor, ActorPolicy
 
 STAGES = ("initial", "collect", "represent", "final", "export")
@@ -64,7 +68,10 @@ def stage_keys(cfg: Config) -> dict[str, str]:
 
 @contextlib.contextmanager
 def _locked(path: Path) -> Iterator[None]:
-    """Hold an exclusive file lock on ``path`` (created) while the block runs."""
+    """Hold an exclusive file lock on ``path`` (created) while the block runs (rank 0 only under torchrun)."""
+    if not distributed.current().main:
+        yield
+        return
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a") as f:
         fcntl.flock(f, fcntl.LOCK_EX)
@@ -107,17 +114,14 @@ class Pipeline:
                  log: Callable[[str], None] = print) -> None:
         if variant not in TRAINED_VARIANTS:
             raise ValueError(f"--variant must be one of {', '.join(TRAINED_VARIANTS)}, got {variant!r}")
-        if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-            raise ValueError("cmrl train does not run under torchrun yet: rsl-rl's multi-GPU path needs CUDA + NCCL "
-                             "(one GPU per rank), and the shared stages would need one rank to run them first; "
-                             "see the README's GPU section")
+        self.ranks = distributed.current()
         self.cfg, self.variant, self.device = cfg, variant, torch.device(device)
         self.out_dir = Path(out_dir)
         self.export_dir = Path(export_dir) if export_dir is not None else Path("policies") / variant
         self.shared_dir = Path(shared_dir) if shared_dir is not None else self.out_dir.parent / "shared"
         self.keys = stage_keys(cfg)
         self.target, self.uses_memory = VARIANTS[variant]
-        self.progress, self.log = progress, log
+        self.progress, self.log = progress and self.ranks.main, log if self.ranks.main else (lambda _: None)
         self._pool = None
         self._eval_plan = None
 
@@ -153,7 +157,8 @@ class Pipeline:
 
     def _record(self, run: dict[str, Any], stage: str, info: dict[str, Any]) -> None:
         run["stages"][stage] = info
-        atomic_write_text(self.run_file, json.dumps(run, indent=2, sort_keys=True, default=float) + "\n")
+        if self.ranks.main:
+            atomic_write_text(self.run_file, json.dumps(run, indent=2, sort_keys=True, default=float) + "\n")
 
     def pool(self):
         """The training scene pool (nominal preset unless configured otherwise), packed on the device."""
@@ -178,7 +183,9 @@ class Pipeline:
         """Run every stage not yet complete (``from_stage``: redo that stage and the ones after it)."""
         if from_stage is not None and from_stage not in STAGES:
             raise ValueError(f"--from-stage must be one of {', '.join(STAGES)}, got {from_stage!r}")
-        run = self._check_run_folder()
+        run = _on_main(self._check_run_folder)
+        if self.ranks.distributed:
+            run["world_size"] = self.ranks.world_size
         redo = set(STAGES[STAGES.index(from_stage):]) if from_stage else set()
         from .export import git_revision
 
@@ -197,7 +204,7 @@ class Pipeline:
         from .ppo import PPOTrainer
 
         trainer = PPOTrainer(self.cfg, stage_cfg, self.pool(), encoder, folder, device=self.device,
-                             seed=self.cfg.seed, eval_plan=self.eval_plan(), curve_path=curve_path)
+                             seed=self.cfg.seed, eval_plan=self.eval_plan, curve_path=curve_path)
         if trainer.iteration:
             self.log(f"{label}: resuming from iteration {trainer.iteration}")
         with _progress(self.progress) as bar:
@@ -215,9 +222,7 @@ class Pipeline:
     def _stage_initial(self, redo: bool) -> dict[str, Any]:
         folder = self.shared("initial")
         with _locked(self.shared_dir / f"{folder.name}.lock"):
-            if redo and folder.exists():
-                shutil.rmtree(folder)
-            if (done := read_stage(folder)) is not None:
+            if (done := _on_main(_prepare, folder, redo)) is not None:
                 return {**done, "skipped": True}
             cam, mem = self.cfg.camera, self.cfg.represent
             encoder = FrozenEncoder.random(cam.height_px, cam.width_px, cam.max_range_m, seed=self.cfg.seed,
@@ -226,11 +231,15 @@ class Pipeline:
             t0 = time.perf_counter()
             summary = self._ppo(self.cfg.train.initial, encoder, folder / "ppo", "stage 1/5 initial policy")
             actor = summary.pop("actor")
-            encoder.save(folder / "encoder")
-            actor.save(folder / "actor.pt", folder / "actor.json")
-            self.log(f"initial policy: {summary['iterations']} iterations, eval success "
-                     f"{summary['final_success_mean']:.2f} ({summary['wall_s'] / 60:.1f} min)")
-            return _finish(folder, {**summary, "folder": str(folder), "session_wall_s": time.perf_counter() - t0})
+
+            def save() -> dict[str, Any]:
+                encoder.save(folder / "encoder")
+                actor.save(folder / "actor.pt", folder / "actor.json")
+                self.log(f"initial policy: {summary['iterations']} iterations, eval success "
+                         f"{summary['final_success_mean']:.2f} ({summary['wall_s'] / 60:.1f} min)")
+                return _finish(folder, {**summary, "folder": str(folder), "session_wall_s": time.perf_counter() - t0})
+
+            return _on_main(save)
 
     def initial_policy(self) -> ActorPolicy:
         """The stage-1 policy (random frozen encoder + its actor)."""
@@ -239,6 +248,9 @@ class Pipeline:
         return ActorPolicy(enc, Actor.load(folder / "actor.pt", folder / "actor.json", self.device), "initial")
 
     def _stage_collect(self, redo: bool) -> dict[str, Any]:
+        return _on_main(self._collect, redo)
+
+    def _collect(self, redo: bool) -> dict[str, Any]:
         from ..policy import camera_signature
         from ..represent.collision_aware import CollisionAwareProcessor
         from ..represent.dataset import DatasetWriter, collect
@@ -269,6 +281,9 @@ class Pipeline:
                                     "folder": str(folder), "wall_s": time.perf_counter() - t0})
 
     def _stage_represent(self, redo: bool) -> dict[str, Any]:
+        return _on_main(self._represent, redo)
+
+    def _represent(self, redo: bool) -> dict[str, Any]:
         from ..represent.dataset import load_dataset
         from ..represent.training import train_memory, train_vae
 
@@ -317,9 +332,7 @@ class Pipeline:
 
     def _stage_final(self, redo: bool) -> dict[str, Any]:
         folder = self.out_dir / "final"
-        if redo and folder.exists():
-            shutil.rmtree(folder)
-        done = read_stage(folder)
+        done = _on_main(_prepare, folder, redo)
         if done is not None and (done["iterations"] >= self.cfg.train.final.max_iterations or done["stopped_early"]):
             return {**done, "skipped": True}
         encoder = FrozenEncoder.load(self.out_dir / "encoder", camera=self.cfg.camera, variant=self.variant,
@@ -327,12 +340,19 @@ class Pipeline:
         summary = self._ppo(self.cfg.train.final, encoder, folder, f"stage 4/5 final policy ({self.variant})",
                             curve_path=self.out_dir / "curve.csv")  # kept current while training runs
         actor = summary.pop("actor")
-        actor.save(folder / "actor.pt", folder / "actor.json")
-        self.log(f"final policy: {summary['iterations']} iterations, eval success {summary['final_success_mean']:.2f}"
-                 f" ({summary['wall_s'] / 60:.1f} min)")
-        return _finish(folder, summary)
+
+        def save() -> dict[str, Any]:
+            actor.save(folder / "actor.pt", folder / "actor.json")
+            self.log(f"final policy: {summary['iterations']} iterations, eval success "
+                     f"{summary['final_success_mean']:.2f} ({summary['wall_s'] / 60:.1f} min)")
+            return _finish(folder, summary)
+
+        return _on_main(save)
 
     def _stage_export(self, redo: bool) -> dict[str, Any]:
+        return _on_main(self._export)
+
+    def _export(self) -> dict[str, Any]:
         from .export import export_policy
 
         t0 = time.perf_counter()
@@ -348,6 +368,29 @@ class Pipeline:
                                summary={k: v for k, v in run["stages"]["final"].items() if k != "skipped"})
         self.log(f"exported {self.export_dir} (ONNX max |torch - onnx| = {report['onnx_max_abs_diff']:.2e})")
         return {**report, "wall_s": time.perf_counter() - t0}
+
+
+def _on_main(fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` on rank 0, its result (or its exception) on every rank."""
+    if not distributed.current().distributed:
+        return fn(*args)
+    outcome: tuple[bool, Any] = (True, None)
+    if distributed.current().main:
+        try:
+            outcome = (True, fn(*args))
+        except Exception as exc:  # noqa: BLE001 - re-raised on every rank, not only on rank 0
+            outcome = (False, exc)
+    ok, value = distributed.broadcast(outcome)
+    if not ok:
+        raise value
+    return value
+
+
+def _prepare(folder: Path, redo: bool) -> dict[str, Any] | None:
+    """Remove ``folder`` to redo its stage; its ``stage.json`` if the stage is complete, else None."""
+    if redo and folder.exists():
+        shutil.rmtree(folder)
+    return read_stage(folder)
 
 
 def _progress(enabled: bool):

@@ -38,6 +38,8 @@ from .curves import CURVE, write_curve
 from .settings import PolicyStageConfig
 
 CHECKPOINT = "checkpoint.pt"
+RANK_SEED_STRIDE = 7919
+"""Rank r seeds its streams with ``seed + RANK_SEED_STRIDE * r`` (rank 0: the single-process seed)."""
 @dataclass
 class IterationInfo:
     """What the progress display shows after each iteration."""
@@ -77,7 +79,8 @@ class PPOTrainer:
         out_dir: Stage folder: ``checkpoint.pt``, ``curve.csv``, ``tb/``.
         device: Torch device.
         seed: Seed of network initialisation, sampling and environment randomisation.
-        eval_plan: Flights of the periodic evaluation (``None``: no evaluation).
+        eval_plan: Flights of the periodic evaluation, or a function that builds them (called on rank 0 only,
+            when first needed); ``None``: no evaluation.
         num_envs: Override of ``cfg.num_envs`` (rank-local count under torchrun).
         curve_path: Where else to keep ``curve.csv`` up to date (the run folder's, ``runs/NAME/curve.csv``).
     """
@@ -85,20 +88,26 @@ class PPOTrainer:
     def __init__(self, cfg: Config, stage: PolicyStageConfig, scenes: SceneBatch, encoder: FrozenEncoder,
                  out_dir: str | Path, *, device: torch.device | str = "cpu", seed: int = 0,
                  eval_plan=None, num_envs: int | None = None, curve_path: str | Path | None = None) -> None:
-        from rsl_rl.runners import OnPolicyRunner
+        from . import distributed
 
+        self.ranks = distributed.current()
         self.cfg, self.stage, self.device = cfg, stage, torch.device(device)
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.eval_plan = eval_plan
+        self._eval_plan = eval_plan
         self.curve_path = Path(curve_path) if curve_path is not None else None
         self.seed = seed
-        seed_everything(seed)
+        # Each rank its own random streams (rank 0's are those of a single-process run); rsl-rl gives every
+        # rank rank 0's initial weights.
+        self.rank_seed = seed + RANK_SEED_STRIDE * self.ranks.rank
+        seed_everything(self.rank_seed)
         self.encoder = encoder
+        if num_envs is None and self.ranks.distributed:
+            num_envs = distributed.split_envs(cfg.num_envs, self.ranks)
         self.env = CmrlVecEnv(cfg, scenes, device=self.device, features=encoder, num_envs=num_envs)
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model summaries
-            self.runner = OnPolicyRunner(self.env, cfg.train.ppo.runner_cfg(), log_dir=str(self.out_dir / "tb"),
-                                         device=str(self.device))
+            self.runner = distributed.runner_class()(self.env, cfg.train.ppo.runner_cfg(),
+                                                     log_dir=str(self.out_dir / "tb"), device=str(self.device))
         self.iteration = 0
         """Completed iterations."""
         self.curve: list[dict[str, Any]] = []
@@ -126,18 +135,36 @@ class PPOTrainer:
         self.runner.alg.load(ckpt["ppo"], None, True)
         self.iteration, self.curve, self.wall_s = ckpt["iteration"], ckpt["curve"], ckpt["wall_s"]
         self.stopped = ckpt.get("stopped", False)
-        self._resume_rng = {**ckpt["rng"], "world": ckpt["world_rng"]}
+        per_rank = ckpt.get("rng_ranks") or [{**ckpt["rng"], "world": ckpt["world_rng"]}]
+        if len(per_rank) == self.ranks.world_size:
+            self._resume_rng = per_rank[self.ranks.rank]
+        else:  # resumed with another number of ranks: fresh streams, still a function of seed and iteration
+            self._resume_rng = None
+            self.rank_seed += 104_729 * self.iteration
 
     def save(self) -> None:
-        """Write ``checkpoint.pt`` (atomically) and ``curve.csv``."""
-        if self.runner.gpu_global_rank != 0:
+        """Write ``checkpoint.pt`` (atomically) and ``curve.csv``; under torchrun every rank calls it."""
+        from . import distributed
+
+        rng = distributed.gather({**_rng_state(), "world": self.env.world.generator.get_state()})
+        sums = distributed.gather(self.parameter_checksum())
+        if not self.ranks.main:
             return
+        if len(set(sums)) > 1:  # rsl-rl averages gradients over ranks: the weights must stay identical
+            raise RuntimeError(f"the ranks' networks diverged (parameter sums {sums}); is the process group broken?")
         atomic_save({"ppo": self.runner.alg.save(), "iteration": self.iteration, "curve": self.curve,
                      "wall_s": self.wall_s, "stopped": self.stopped, "rng": _rng_state(),
-                     "world_rng": self.env.world.generator.get_state()}, self.checkpoint_path)
+                     "world_rng": self.env.world.generator.get_state(), "rng_ranks": rng,
+                     "world_size": self.ranks.world_size, "parameter_checksums": sums}, self.checkpoint_path)
         write_curve(self.curve, self.out_dir / CURVE)
         if self.curve_path is not None:
             write_curve(self.curve, self.curve_path)
+
+    def parameter_checksum(self) -> float:
+        """Sum of every actor and critic weight (equal on all ranks while they train in step)."""
+        alg = self.runner.alg
+        with torch.no_grad():
+            return float(sum(p.double().sum() for m in (alg.actor, alg.critic) for p in m.parameters()))
 
     # ------------------------------------------------------------------------------------------------------------------
     def actor(self) -> Actor:
@@ -153,7 +180,9 @@ class PPOTrainer:
         from ..evaluate.metrics import aggregate
         from ..evaluate.runner import evaluate
 
-        plan = self.eval_plan
+        if callable(self._eval_plan):
+            self._eval_plan = self._eval_plan()
+        plan = self._eval_plan
         rows, _, _ = evaluate([("training", self.policy())], plan, self.cfg, self.device, samples_per_preset=0)
         preset = plan.spec.presets[0]
         agg = aggregate(rows, plan.spec.radii_m[preset], plan.spec.repetitions)
@@ -177,17 +206,20 @@ class PPOTrainer:
 
         Resumed runs continue from the checkpoint's iteration; a finished run returns at once.
         """
+        from . import distributed
+
         runner, alg, env, stage = self.runner, self.runner.alg, self.env, self.stage
         total = stage.max_iterations
-        evaluating = self.eval_plan is not None and runner.gpu_global_rank == 0
+        periodic = self._eval_plan is not None  # the same on every rank: when to checkpoint and sync the stop flag
+        evaluating = periodic and self.ranks.main
         # Random streams start here (not at construction), so that what happens in between does not matter:
         # a fresh run from the seed, a resumed one from the checkpoint's state.
         if self._resume_rng is not None:
             _set_rng_state(self._resume_rng)
             env.world.generator.set_state(self._resume_rng["world"])
         else:
-            seed_everything(self.seed + 1)
-            env.world.generator.manual_seed(self.seed + 1)
+            seed_everything(self.rank_seed + 1)
+            env.world.generator.manual_seed(self.rank_seed + 1)
         runner.logger.init_logging_writer()
         obs = env.get_observations().to(self.device)
         alg.train_mode()
@@ -223,13 +255,15 @@ class PPOTrainer:
             n_ended = sum(ended.values())
             train_success = ended["success"] / n_ended if n_ended else None
             last = self.iteration >= total
-            if evaluating and (self.iteration % stage.eval_every == 0 or last):
-                last_eval = self._curve_point(train_success)["success_mean"]
-                if stage.stop_success is not None and last_eval >= stage.stop_success:
-                    self.stopped = True
+            if periodic and (self.iteration % stage.eval_every == 0 or last):
+                if evaluating:
+                    last_eval = self._curve_point(train_success)["success_mean"]
+                    if stage.stop_success is not None and last_eval >= stage.stop_success:
+                        self.stopped = True
+                self.stopped = distributed.broadcast(self.stopped)
             self.wall_s += time.perf_counter() - t0
             if self.stopped or last or self.iteration % stage.checkpoint_every == 0 or (
-                    evaluating and self.iteration % stage.eval_every == 0):
+                    periodic and self.iteration % stage.eval_every == 0):
                 self.save()
             if on_iteration is not None:
                 on_iteration(IterationInfo(self.iteration, total, self.fps[-1], train_success, last_eval))
