@@ -33,7 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     d = bsub.add_parser("deploy", parents=[config_options()], help="deployment inference time and loopback latency",
                         description="Per-frame inference (encoder + LSTM + actor, batch 1, one thread; torch and "
                                     "onnxruntime) and depth-published -> command-received latency over zenoh on "
-                                    "loopback with a policy node process.")
+                                    "loopback with a policy node process, next to the transport floor (the same exchange with an echo "
+                                    "node instead of the policy: zenoh and the processes alone).")
     d.add_argument("--policy", default="policies/cmrl", help="policy folder (default policies/cmrl)")
     d.add_argument("--frames", type=int, default=500, help="frames for the inference timing")
     d.add_argument("--loopback-frames", type=int, default=200, help="frames over loopback (10 Hz; 0 skips)")
@@ -172,6 +173,7 @@ def run_deploy(args: argparse.Namespace) -> int:
         passthrough = [a for o in args.overrides for a in ("--set", o)]
         out["loopback"] = bench_loopback(args.policy, cfg, frames=args.loopback_frames, runtime=args.runtime,
                                          config_args=passthrough)
+        out["transport_floor"] = bench_loopback(args.policy, cfg, frames=args.loopback_frames, echo=True)
     if args.hil_scenes > 0:
         out["hil"] = bench_hil(args.policy, cfg, args.out, scenes=args.hil_scenes,
                                config_args=[a for o in args.overrides for a in ("--set", o)])

@@ -278,6 +278,14 @@ def test_loopback_hil_flight_reaches_the_goal(tmp_path):
     assert reports[0]["commands"] > 10
 
 
+def test_latency_bench_echo_node_answers_every_depth_frame():
+    from cmrl_ti.deploy.bench import bench_loopback
+
+    out = bench_loopback(str(SHIPPED), Config(), frames=12, echo=True)
+    assert out["runtime"] == "echo" and out["commands"] >= 12  # 12 + 5 warm-up frames sent
+    assert 0.0 < out["p50_ms"] <= out["p99_ms"] <= out["max_ms"]
+
+
 @pytest.mark.skipif(not SHIPPED.is_dir(), reason="no shipped policy")
 def test_killing_the_policy_process_makes_the_vehicle_brake_and_hold(tmp_path, rt):
     from cmrl_ti.deploy import nodes

@@ -2,9 +2,13 @@
 
 - ``inference``: encoder + LSTM + actor for one frame (batch 1) on one CPU thread, torch and onnxruntime,
   over recorded-looking inputs (random depth and state; the time does not depend on the values).
+  ``onnx_paced``: the same onnxruntime step with 100 ms of idle time before each frame, as the policy node
+  sees frames at 10 Hz (a CPU that idles between frames is slower to wake than one in a tight loop).
 - ``loopback``: a policy node in its own process; this process publishes odometry (100 Hz), a goal and depth
   frames (10 Hz) over zenoh on loopback and receives the commands; latency is the command's arrival time minus
   the stamp of the depth frame it answers (same clock), inference included.
+- ``transport_floor``: the same exchange with an echo node in place of the policy node (it decodes each depth
+  frame and answers with a zero command, no inference): what zenoh and the two Python processes cost alone.
 """
 
 from __future__ import annotations
@@ -27,8 +31,9 @@ def _stats(ms: list[float]) -> dict[str, float]:
             "max_ms": float(a.max()), "mean_ms": float(a.mean()), "samples": int(a.size)}
 
 
-def bench_inference(policy_dir: str, cfg: Config, frames: int = 500, warmup: int = 20) -> dict[str, Any]:
-    """Per-frame inference time (ms) of the torch and onnxruntime paths on one thread."""
+def bench_inference(policy_dir: str, cfg: Config, frames: int = 500, warmup: int = 20,
+                    paced_frames: int = 100) -> dict[str, Any]:
+    """Per-frame inference time (ms) of the torch and onnxruntime paths on one thread (and onnx at 10 Hz)."""
     from ..policy import load_policy
     from .controller import OnnxPolicy
 
@@ -49,24 +54,60 @@ def bench_inference(policy_dir: str, cfg: Config, frames: int = 500, warmup: int
                 if i >= warmup:
                     times.append(1e3 * (time.perf_counter() - t0))
             out[name] = _stats(times)
+        if paced_frames > 0:
+            pol = OnnxPolicy(policy_dir, threads=1)
+            times = []
+            for i in range(paced_frames):
+                time.sleep(0.1)
+                t0 = time.perf_counter()
+                pol(depth[i % len(depth)], state[i % len(state)])
+                times.append(1e3 * (time.perf_counter() - t0))
+            out["onnx_paced"] = {"rate_hz": 10.0, **_stats(times)}
         return out
     finally:
         torch.set_num_threads(before)
 
 
+def _echo_node(vehicle: str, listen: str, connect: str) -> None:
+    """The transport floor's far end: every depth frame answered at once with a zero command."""
+    from . import messages as m
+    from .transport import Node, run_loop
+
+    node = Node("policy", vehicle, listen=[listen], connect=[connect])
+    node.subscribe("depth", lambda f, t: node.publish("cmd", m.Command(node.header("cmd"), 0, (0.0, 0.0, 0.0), 0.0,
+                                                                       f.header.stamp_ns)))
+
+    def body(now: float) -> bool:
+        node.tick()
+        node.heartbeat(now)
+        return True
+
+    run_loop(100.0, body)
+
+
 def bench_loopback(policy_dir: str, cfg: Config, frames: int = 200, runtime: str = "torch",
-                   config_args: list[str] | None = None) -> dict[str, Any]:
-    """Depth published -> command received latency (ms) with a policy node process on loopback."""
+                   config_args: list[str] | None = None, echo: bool = False) -> dict[str, Any]:
+    """Depth published -> command received latency (ms) with a policy node process on loopback.
+
+    ``echo``: an echo node (no inference) in place of the policy node: the transport floor.
+    """
+    import multiprocessing
+
     from . import messages as m
     from .launch import free_port, stop_process
     from .transport import Node, run_loop
 
     ep = [f"tcp/127.0.0.1:{free_port()}" for _ in range(2)]
     node = Node("bench", "bench0", listen=[ep[0]])
-    proc = subprocess.Popen([sys.executable, "-m", "cmrl_ti.cli.main", "deploy", "policy", "--policy", policy_dir,
-                             "--runtime", runtime, "--vehicle", "bench0", "--listen", ep[1], "--connect", ep[0],
-                             "--threads", "1", *(config_args or [])],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if echo:  # a fresh interpreter (spawn): zenoh and Taichi must not be forked
+        proc = multiprocessing.get_context("spawn").Process(target=_echo_node, args=("bench0", ep[1], ep[0]),
+                                                            daemon=True)
+        proc.start()
+    else:
+        proc = subprocess.Popen([sys.executable, "-m", "cmrl_ti.cli.main", "deploy", "policy", "--policy",
+                                 policy_dir, "--runtime", runtime, "--vehicle", "bench0", "--listen", ep[1],
+                                 "--connect", ep[0], "--threads", "1", *(config_args or [])],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     latencies: list[float] = []
     up = threading.Event()
     node.subscribe("status/policy", lambda st, t: up.set(), kind="status")
@@ -94,11 +135,15 @@ def bench_loopback(policy_dir: str, cfg: Config, frames: int = 200, runtime: str
         run_loop(100.0, body)
         time.sleep(0.5)
     finally:
-        stop_process(proc)
+        if echo:
+            proc.terminate()
+            proc.join(10)
+        else:
+            stop_process(proc)
         node.close()
     if len(latencies) < frames // 2:
         raise RuntimeError(f"only {len(latencies)} commands came back for {frames} frames")
-    return {"runtime": runtime, "frames_sent": frames + 5, "commands": len(latencies), **_stats(latencies[5:])}
+    return {"runtime": "echo" if echo else runtime, "frames_sent": frames + 5, "commands": len(latencies), **_stats(latencies[5:])}
 
 
 def bench_hil(policy_dir: str, cfg: Config, out_dir, scenes: int = 20, seed: int = 0,
