@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 from .common import CommandError, build_config, config_options
@@ -68,7 +69,10 @@ def run_pipeline(args: argparse.Namespace) -> int:
         raise CommandError("cmrl train needs --variant and --out (or a stage: cmrl train vae|lstm ...)")
     cfg = build_config(args, seed=args.seed)
     ranks = distributed.setup(args.device)  # torchrun: join the job (and pin this rank's GPU) before CUDA starts
-    rt = runtime.init(args.device, cpu_threads=args.threads)
+    threads = args.threads
+    if threads is None and ranks.distributed:  # CPU ranks on one machine share its cores
+        threads = max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", ranks.world_size)))
+    rt = runtime.init(args.device, cpu_threads=threads)
     pipe = Pipeline(cfg, args.variant, args.out, export_dir=args.export, shared_dir=args.shared,
                     device=rt.torch_device, progress=not args.no_progress)
     try:

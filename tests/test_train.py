@@ -296,3 +296,11 @@ def test_torchrun_with_two_cpu_ranks_trains_one_policy(tmp_path):
     # 8 environments split 4 + 4: an iteration is still 4 steps x 8 environments
     curve = (tmp_path / "runs" / "v" / "curve.csv").read_text().splitlines()
     assert curve[-1].split(",")[1] == str(2 * 4 * 8)
+
+
+def test_environments_split_evenly_across_ranks_or_not_at_all():
+    from cmrl_ti.train.distributed import Ranks, split_envs
+
+    assert split_envs(512, Ranks(world_size=4, rank=3, local_rank=3)) == 128
+    with pytest.raises(ValueError, match="multiple of 3"):
+        split_envs(512, Ranks(world_size=3))

@@ -21,8 +21,9 @@ from typing import Any
 
 import torch
 
-#: How long a rank waits for the others at a collective: rank 0 may train the VAE and LSTM meanwhile.
-TIMEOUT = datetime.timedelta(hours=4)
+#: How long a rank waits for the others at a collective: rank 0 may meanwhile collect, train the VAE and
+#: LSTM, or wait for another job's lock on a shared stage.
+TIMEOUT = datetime.timedelta(days=2)
 
 
 @dataclass(frozen=True)
@@ -101,9 +102,10 @@ def gather(value: Any) -> list[Any] | None:
 
 
 def split_envs(num_envs: int, ranks: Ranks) -> int:
-    """Environments of one rank: ``num_envs`` shared out evenly (at least one each)."""
-    if num_envs < ranks.world_size:
-        raise ValueError(f"num_envs={num_envs} cannot be split across {ranks.world_size} ranks")
+    """Environments of one rank: ``num_envs`` shared out evenly."""
+    if num_envs % ranks.world_size:
+        raise ValueError(f"num_envs={num_envs} does not split evenly across {ranks.world_size} ranks; "
+                         f"pick a multiple of {ranks.world_size}")
     return num_envs // ranks.world_size
 
 

@@ -115,6 +115,9 @@ class Pipeline:
         if variant not in TRAINED_VARIANTS:
             raise ValueError(f"--variant must be one of {', '.join(TRAINED_VARIANTS)}, got {variant!r}")
         self.ranks = distributed.current()
+        if self.ranks.distributed and not torch.distributed.is_initialized():
+            raise ValueError("under torchrun, join the job with cmrl_ti.train.distributed.setup(device) before "
+                             "building a Pipeline (cmrl train does)")
         self.cfg, self.variant, self.device = cfg, variant, torch.device(device)
         self.out_dir = Path(out_dir)
         self.export_dir = Path(export_dir) if export_dir is not None else Path("policies") / variant
@@ -184,8 +187,7 @@ class Pipeline:
         if from_stage is not None and from_stage not in STAGES:
             raise ValueError(f"--from-stage must be one of {', '.join(STAGES)}, got {from_stage!r}")
         run = _on_main(self._check_run_folder)
-        if self.ranks.distributed:
-            run["world_size"] = self.ranks.world_size
+        run["world_size"] = self.ranks.world_size  # of this session (a run may resume with another count)
         redo = set(STAGES[STAGES.index(from_stage):]) if from_stage else set()
         from .export import git_revision
 
@@ -375,14 +377,17 @@ def _on_main(fn: Callable[..., Any], *args: Any) -> Any:
     if not distributed.current().distributed:
         return fn(*args)
     outcome: tuple[bool, Any] = (True, None)
+    error: Exception | None = None
     if distributed.current().main:
         try:
             outcome = (True, fn(*args))
-        except Exception as exc:  # noqa: BLE001 - re-raised on every rank, not only on rank 0
-            outcome = (False, exc)
+        except Exception as exc:  # noqa: BLE001 - every rank must stop, not only rank 0
+            error, outcome = exc, (False, f"{type(exc).__name__}: {exc}")  # a string always pickles
     ok, value = distributed.broadcast(outcome)
+    if error is not None:
+        raise error
     if not ok:
-        raise value
+        raise RuntimeError(f"rank 0 failed: {value}")
     return value
 
 

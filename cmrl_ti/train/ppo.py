@@ -59,13 +59,18 @@ def seed_everything(seed: int) -> None:
 
 
 def _rng_state() -> dict[str, Any]:
-    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():  # action sampling on the GPU draws from here
+        state["cuda"] = torch.cuda.get_rng_state()
+    return state
 
 
 def _set_rng_state(state: dict[str, Any]) -> None:
     random.setstate(state["python"])
     np.random.set_state(state["numpy"])
     torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state(state["cuda"])
 
 
 class PPOTrainer:
@@ -110,6 +115,8 @@ class PPOTrainer:
                                                      log_dir=str(self.out_dir / "tb"), device=str(self.device))
         self.iteration = 0
         """Completed iterations."""
+        self.env_steps = 0
+        """Environment steps of those iterations, all ranks (kept as a total: the rank count may change)."""
         self.curve: list[dict[str, Any]] = []
         self.wall_s = 0.0
         """Training wall-clock so far (all sessions), evaluations included."""
@@ -131,9 +138,11 @@ class PPOTrainer:
     def _load(self) -> None:
         if not self.checkpoint_path.is_file():
             return
-        ckpt = torch.load(self.checkpoint_path, map_location=self.device, weights_only=False)
+        # On the CPU: RNG states must stay CPU tensors; rsl-rl's load moves weights and optimiser state over.
+        ckpt = torch.load(self.checkpoint_path, map_location="cpu", weights_only=False)
         self.runner.alg.load(ckpt["ppo"], None, True)
         self.iteration, self.curve, self.wall_s = ckpt["iteration"], ckpt["curve"], ckpt["wall_s"]
+        self.env_steps = int(ckpt.get("env_steps", self.iteration * self.steps_per_iteration))
         self.stopped = ckpt.get("stopped", False)
         per_rank = ckpt.get("rng_ranks") or [{**ckpt["rng"], "world": ckpt["world_rng"]}]
         if len(per_rank) == self.ranks.world_size:
@@ -148,12 +157,13 @@ class PPOTrainer:
 
         rng = distributed.gather({**_rng_state(), "world": self.env.world.generator.get_state()})
         sums = distributed.gather(self.parameter_checksum())
+        # rsl-rl averages gradients over ranks, so the weights must stay identical; every rank stops if not.
+        if distributed.broadcast(sums is not None and len(set(sums)) > 1):
+            raise RuntimeError(f"the ranks' networks diverged (parameter sums {sums}); is the process group broken?")
         if not self.ranks.main:
             return
-        if len(set(sums)) > 1:  # rsl-rl averages gradients over ranks: the weights must stay identical
-            raise RuntimeError(f"the ranks' networks diverged (parameter sums {sums}); is the process group broken?")
         atomic_save({"ppo": self.runner.alg.save(), "iteration": self.iteration, "curve": self.curve,
-                     "wall_s": self.wall_s, "stopped": self.stopped, "rng": _rng_state(),
+                     "wall_s": self.wall_s, "stopped": self.stopped, "rng": _rng_state(), "env_steps": self.env_steps,
                      "world_rng": self.env.world.generator.get_state(), "rng_ranks": rng,
                      "world_size": self.ranks.world_size, "parameter_checksums": sums}, self.checkpoint_path)
         write_curve(self.curve, self.out_dir / CURVE)
@@ -190,7 +200,7 @@ class PPOTrainer:
                 "collision_rate": agg["collision_rate"], "timeout_rate": agg["timeout_rate"]}
 
     def _curve_point(self, train_success: float | None) -> dict[str, Any]:
-        row = {"iteration": self.iteration, "env_steps": self.iteration * self.steps_per_iteration,
+        row = {"iteration": self.iteration, "env_steps": self.env_steps,
                "wall_s": self.wall_s, "train_success_rate": train_success, **self.evaluate()}
         self.curve.append(row)
         writer = self.runner.logger.writer
@@ -250,6 +260,7 @@ class PPOTrainer:
                                   action_std=alg.get_policy().output_std, rnd_weight=None)
             self.fps.append(self.steps_per_iteration / (t2 - t0))
             self.iteration += 1
+            self.env_steps += self.steps_per_iteration
             runner.current_learning_iteration = self.iteration
             ended = {k: env.outcome_counts[k] - before[k] for k in before}
             n_ended = sum(ended.values())
@@ -277,7 +288,7 @@ class PPOTrainer:
         def first_reaching(x: float) -> int | None:
             return next((int(r["iteration"]) for r in self.curve if r["success_mean"] >= x), None)
 
-        return {"iterations": self.iteration, "env_steps": self.iteration * self.steps_per_iteration,
+        return {"iterations": self.iteration, "env_steps": self.env_steps,
                 "wall_s": self.wall_s, "mean_fps": float(np.mean(self.fps)) if self.fps else None,
                 "final_success_mean": self.curve[-1]["success_mean"] if self.curve else None,
                 "final_success_std": self.curve[-1]["success_std"] if self.curve else None,
