@@ -33,8 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d = bsub.add_parser("deploy", parents=[config_options()], help="deployment inference time and loopback latency",
                         description="Per-frame inference (encoder + LSTM + actor, batch 1, one thread; torch and "
                                     "onnxruntime) and depth-published -> command-received latency over zenoh on "
-                                    "loopback with a policy node process, next to the transport floor (the same exchange with an echo "
-                                    "node instead of the policy: zenoh and the processes alone).")
+                                    "loopback with a policy node process, next to the transport floor (the "
+                                    "same exchange with an echo node instead of the policy: zenoh and the "
+                                    "processes alone).")
     d.add_argument("--policy", default="policies/cmrl", help="policy folder (default policies/cmrl)")
     d.add_argument("--frames", type=int, default=500, help="frames for the inference timing")
     d.add_argument("--loopback-frames", type=int, default=200, help="frames over loopback (10 Hz; 0 skips)")

@@ -143,7 +143,8 @@ def bench_loopback(policy_dir: str, cfg: Config, frames: int = 200, runtime: str
         node.close()
     if len(latencies) < frames // 2:
         raise RuntimeError(f"only {len(latencies)} commands came back for {frames} frames")
-    return {"runtime": "echo" if echo else runtime, "frames_sent": frames + 5, "commands": len(latencies), **_stats(latencies[5:])}
+    return {"runtime": "echo" if echo else runtime, "frames_sent": frames + 5, "commands": len(latencies),
+            **_stats(latencies[5:])}
 
 
 def bench_hil(policy_dir: str, cfg: Config, out_dir, scenes: int = 20, seed: int = 0,

@@ -6,9 +6,9 @@ NCCL and on ``cuda:<local_rank>``; :class:`DistributedRunner` keeps everything e
 up the group this module made instead (NCCL on CUDA, Gloo on the CPU), so the same path runs on two CPU
 processes in a test and on N GPUs for real.
 
-Each rank simulates ``num_envs / world_size`` environments with its own seed (``seed + rank``); rank 0 runs
-the stages that are not PPO (collection, representation, export), evaluates, and writes checkpoints and
-artifacts, while the other ranks wait at a barrier. On CUDA each rank sees only its own GPU
+Each rank simulates ``num_envs / world_size`` environments with its own seed (``seed + 7919 * rank``); rank 0
+runs the stages that are not PPO (collection, representation, export), evaluates, and writes checkpoints and
+artifacts, while the other ranks wait for its results (:func:`broadcast`). On CUDA each rank sees only its own GPU
 (``CUDA_VISIBLE_DEVICES`` is narrowed before CUDA starts), so Taichi and torch both use ``cuda:0`` of it.
 """
 
@@ -74,12 +74,6 @@ def setup(device: str) -> Ranks:
         torch.distributed.init_process_group(backend="nccl" if device == "cuda" else "gloo", timeout=TIMEOUT,
                                              rank=ranks.rank, world_size=ranks.world_size)
     return ranks
-
-
-def barrier() -> None:
-    """Wait for every rank (no-op outside a job)."""
-    if current().distributed:
-        torch.distributed.barrier()
 
 
 def broadcast(value: Any) -> Any:

@@ -40,6 +40,8 @@ from .settings import PolicyStageConfig
 CHECKPOINT = "checkpoint.pt"
 RANK_SEED_STRIDE = 7919
 """Rank r seeds its streams with ``seed + RANK_SEED_STRIDE * r`` (rank 0: the single-process seed)."""
+
+
 @dataclass
 class IterationInfo:
     """What the progress display shows after each iteration."""
@@ -144,7 +146,7 @@ class PPOTrainer:
         self.iteration, self.curve, self.wall_s = ckpt["iteration"], ckpt["curve"], ckpt["wall_s"]
         self.env_steps = int(ckpt.get("env_steps", self.iteration * self.steps_per_iteration))
         self.stopped = ckpt.get("stopped", False)
-        per_rank = ckpt.get("rng_ranks") or [{**ckpt["rng"], "world": ckpt["world_rng"]}]
+        per_rank = ckpt.get("rng_ranks") or [{**ckpt["rng"], "world": ckpt["world_rng"]}]  # or an older layout
         if len(per_rank) == self.ranks.world_size:
             self._resume_rng = per_rank[self.ranks.rank]
         else:  # resumed with another number of ranks: fresh streams, still a function of seed and iteration
@@ -163,9 +165,9 @@ class PPOTrainer:
         if not self.ranks.main:
             return
         atomic_save({"ppo": self.runner.alg.save(), "iteration": self.iteration, "curve": self.curve,
-                     "wall_s": self.wall_s, "stopped": self.stopped, "rng": _rng_state(), "env_steps": self.env_steps,
-                     "world_rng": self.env.world.generator.get_state(), "rng_ranks": rng,
-                     "world_size": self.ranks.world_size, "parameter_checksums": sums}, self.checkpoint_path)
+                     "wall_s": self.wall_s, "stopped": self.stopped, "env_steps": self.env_steps,
+                     "rng_ranks": rng, "world_size": self.ranks.world_size, "parameter_checksums": sums},
+                    self.checkpoint_path)
         write_curve(self.curve, self.out_dir / CURVE)
         if self.curve_path is not None:
             write_curve(self.curve, self.curve_path)
