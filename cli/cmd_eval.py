@@ -19,8 +19,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", nargs="+", metavar="POLICY",
                    help="policy folders (policies/cmrl ...) or built-in names (baseline/reactive)")
     p.add_argument("--envs", default="all", help="all (the six test presets), nominal, or a comma list")
-    p.add_argument("--protocol", default="quick", choices=("quick", "full", "training"),
-                   help="quick: 2 repetitions x 50 flights; full: 8 x 500 (default quick)")
+    p.add_argument("--protocol", default="quick",
+                   choices=("quick", "full", "training", "validation", "single-obstacle"),
+                   help="quick: 2 repetitions x 50 flights; full: 8 x 500; validation: nominal obstacles at "
+                        "radii 2.0-3.5 m; single-obstacle: one cylinder on the start-goal line, 1 cm to 5 m "
+                        "(--flights per diameter x distance x offset, default 2) (default quick)")
     p.add_argument("--seed", type=int, default=0, help="protocol seed (layouts and endpoints derive from it)")
     p.add_argument("--scene", help="fly this scene file instead of the protocol")
     p.add_argument("--flights", type=int, default=None,
@@ -66,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
             read_manifest(spec)
     console = Console(stderr=True)
     rt = runtime.init(args.device, cpu_threads=args.threads)
+    if args.protocol == "single-obstacle" and not args.scene:
+        return run_single_obstacle(args, cfg, rt, console)
     t0 = time.perf_counter()
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                TimeRemainingColumn())
@@ -96,6 +101,32 @@ def run(args: argparse.Namespace) -> int:
     paths["timing"].write_text(json.dumps({k: round(v, 3) for k, v in timing.items()}, indent=2) + "\n")
     print(format_table(summary))
     print(f"\n{plan.size} flights x {len(args.policy)} policies in {timing['wall_s']:.1f} s -> "
+          + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def run_single_obstacle(args: argparse.Namespace, cfg, rt, console) -> int:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from cmrl_ti.evaluate.runner import evaluate
+    from cmrl_ti.evaluate.single_obstacle import (
+        build_single_obstacle_plan,
+        format_single_obstacle,
+        summarize_single_obstacle,
+        write_single_obstacle,
+    )
+
+    t0 = time.perf_counter()
+    sop = build_single_obstacle_plan(cfg, flights=args.flights or 2, seed=args.seed)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console) as bar:
+        tasks = {p: bar.add_task(f"flying {p}", total=sop.plan.size) for p in args.policy}
+        rows, _, _ = evaluate(args.policy, sop.plan, cfg, rt.torch_device, batch_envs=args.batch_envs,
+                              samples_per_preset=0, progress=lambda p, k: bar.advance(tasks[p], k))
+    summary = summarize_single_obstacle(sop, rows, args.policy)
+    paths = write_single_obstacle(Path(args.out), summary, rows)
+    print(format_single_obstacle(summary))
+    print(f"\n{sop.plan.size} flights x {len(args.policy)} policies in {time.perf_counter() - t0:.1f} s -> "
           + ", ".join(str(p) for p in paths.values()))
     return 0
 

@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="folder of artifacts shared between variants (default: shared/ next to --out)")
     p.add_argument("--from-stage", choices=("initial", "collect", "represent", "final", "export"), default=None,
                    help="redo this stage and every later one")
+    p.add_argument("--encoder", default=None, metavar="DIR",
+                   help="train only the final policy, on this saved encoder (e.g. policies/cmrl/encoder): "
+                        "stages 1-3 are skipped")
     p.add_argument("--seed", type=int, default=None, help="seed (default: the configuration's, 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
     p.set_defaults(func=run_pipeline)
@@ -74,7 +77,7 @@ def run_pipeline(args: argparse.Namespace) -> int:
         threads = max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", ranks.world_size)))
     rt = runtime.init(args.device, cpu_threads=threads)
     pipe = Pipeline(cfg, args.variant, args.out, export_dir=args.export, shared_dir=args.shared,
-                    device=rt.torch_device, progress=not args.no_progress)
+                    device=rt.torch_device, progress=not args.no_progress, encoder_from=args.encoder)
     try:
         run = pipe.run(from_stage=args.from_stage)
     finally:

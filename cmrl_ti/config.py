@@ -138,6 +138,9 @@ class SceneConfig:
     """Scene preset name (see ``SCENE_PRESETS``)."""
     radius_m: float | None = None
     """Poisson-disk radius (minimum centre spacing); ``None`` takes the preset's default."""
+    radius_range_m: tuple[float, float] | None = None
+    """Training pools only: each pool scene draws its Poisson radius uniformly from ``[low, high]`` metres
+    (a density range) instead of using ``radius_m``. ``None``: every pool scene at ``resolved_radius_m``."""
     pool_size: int = 128
     """Number of pre-generated scenes environments draw from at reset (generation is off the hot path)."""
     max_attempts: int = 50
@@ -150,6 +153,10 @@ class SceneConfig:
         _check(self.preset in SCENE_PRESETS, "preset",
                f"unknown preset {self.preset!r}; known: {', '.join(SCENE_PRESETS)}")
         _check(self.radius_m is None or self.radius_m > 0, "radius_m", f"must be positive, got {self.radius_m}")
+        if self.radius_range_m is not None:
+            _check(len(self.radius_range_m) == 2, "radius_range_m", f"needs [low, high], got {self.radius_range_m}")
+            lo, hi = self.radius_range_m
+            _check(0 < lo <= hi, "radius_range_m", f"need 0 < low <= high, got {self.radius_range_m}")
         _check(self.pool_size >= 1, "pool_size", "must be >= 1")
         _check(self.max_attempts >= 1, "max_attempts", "must be >= 1")
 
@@ -400,9 +407,12 @@ class VAEConfig:
     """Adam learning rate (halved on plateau)."""
     batch_size: int = 64
     """Images per batch."""
-    max_epochs: int = 8
-    """Upper bound on epochs: the pipeline's CPU budget (about 60 s an epoch for the default dataset, 60 k
-    frames at 64 x 64, on one core); early stopping may end sooner."""
+    max_epochs: int = 40
+    """Upper bound on epochs; training normally ends by early stopping on the held-out loss (``patience``) or
+    at ``time_budget_s``."""
+    time_budget_s: float = 720.0
+    """Wall-clock budget: no new epoch starts after this (about 60 s an epoch for 60 k frames at 64 x 64 on
+    one core). The metrics record which of patience, budget or ``max_epochs`` ended the fit."""
     patience: int = 3
     """Epochs without held-out improvement before stopping."""
     val_fraction: float = 0.1
@@ -414,6 +424,7 @@ class VAEConfig:
         _check(self.learning_rate > 0, "learning_rate", "must be positive")
         _check(self.batch_size >= 1, "batch_size", "must be >= 1")
         _check(self.max_epochs >= 1, "max_epochs", "must be >= 1")
+        _check(self.time_budget_s > 0, "time_budget_s", "must be positive")
         _check(self.patience >= 1, "patience", "must be >= 1")
         _check(0.0 < self.val_fraction < 1.0, "val_fraction", "must be in (0, 1)")
 
@@ -427,13 +438,19 @@ class MemoryConfig:
     horizon_steps: int = 10
     """T: the past frame reconstructed, in control steps (1 s at 10 Hz)."""
     sequence_length: int = 32
-    """Training windows, in steps (truncated BPTT)."""
+    """Chunk (``carry_state``) or window length, in steps: gradients flow back this far."""
+    carry_state: bool = True
+    """Train the way the policy runs: whole episodes from their first step, in consecutive chunks with the
+    LSTM state carried between them (truncated BPTT), so that step 500 of an episode is in the training
+    distribution. ``False``: independent windows from a zero state (the release's way)."""
     learning_rate: float = 1e-3
     """Adam learning rate."""
     batch_size: int = 32
     """Sequences per batch."""
-    max_epochs: int = 6
-    """Upper bound on epochs: the pipeline's CPU budget (about 80 s an epoch for the default dataset)."""
+    max_epochs: int = 40
+    """Upper bound on epochs (about 80 s each for the default dataset on one core); see ``time_budget_s``."""
+    time_budget_s: float = 720.0
+    """Wall-clock budget: no new epoch starts after this."""
     patience: int = 3
     """Epochs without held-out improvement before stopping."""
 
@@ -444,6 +461,7 @@ class MemoryConfig:
         _check(self.learning_rate > 0, "learning_rate", "must be positive")
         _check(self.batch_size >= 1, "batch_size", "must be >= 1")
         _check(self.max_epochs >= 1, "max_epochs", "must be >= 1")
+        _check(self.time_budget_s > 0, "time_budget_s", "must be positive")
         _check(self.patience >= 1, "patience", "must be >= 1")
 
 

@@ -95,3 +95,54 @@ def test_collect_records_whole_episodes(rt, tmp_path):
     assert np.allclose(ds.ca_m, np.clip(ds.raw_m - 0.15, 0, None), atol=1.5e-3)
     assert set(ds.scene_seed.tolist()) <= {s.seed for s in world.scenes.scenes}
 
+
+
+def test_episode_kinds_follow_the_fractions():
+    from cmrl_ti.represent.dataset import episode_kinds
+    from cmrl_ti.train.settings import CoverageConfig
+
+    kinds = episode_kinds(50, CoverageConfig(noisy_fraction=0.3, yaw_fraction=0.2, wall_fraction=0.1), seed=3)
+    assert {k: kinds.count(k) for k in set(kinds)} == {"noisy": 15, "yaw": 10, "wall": 5, "plain": 20}
+    assert kinds[:20] != sorted(kinds[:20])  # spread over the recording, not in blocks
+    assert episode_kinds(5, None) == ["plain"] * 5
+    assert episode_kinds(50, CoverageConfig(noisy_fraction=0, yaw_fraction=0, wall_fraction=0)) == ["plain"] * 50
+
+
+def test_collect_with_coverage_records_the_stated_mix(rt, tmp_path):
+    from cmrl_ti.baselines.reactive import ReactiveController
+    from cmrl_ti.config import Config, EpisodeConfig
+    from cmrl_ti.represent.dataset import episode_kinds
+    from cmrl_ti.sim.scene import generate_pool
+    from cmrl_ti.sim.scene_batch import pack_scenes
+    from cmrl_ti.sim.world import World
+    from cmrl_ti.train.settings import CoverageConfig
+
+    cov = CoverageConfig(noisy_fraction=0.25, yaw_fraction=0.25, wall_fraction=0.25, yaw_offset_max_deg=60.0)
+    cfg = Config(episode=EpisodeConfig(max_episode_s=2.0), num_envs=4)
+    world = World(cfg, pack_scenes(generate_pool(cfg, 2, 0)))
+    writer = DatasetWriter(tmp_path / "d", manifest_extra={"camera": {"max_range_m": 10.0}})
+    manifest = collect(world, ReactiveController(cfg), lambda d: d, episodes=8, writer=writer, coverage=cov, seed=4)
+    assert manifest["kinds"] == {"plain": 2, "noisy": 2, "yaw": 2, "wall": 2}
+    ds = load_dataset(tmp_path / "d")
+    first = ds.state[ds.step == 0]
+    yaw_off = np.angle(np.exp(1j * (first[:, 10] - np.arctan2(first[:, 3], first[:, 2]))))
+    # Episodes are written as they end, so compare counts: exactly the two yaw episodes start turned away.
+    assert int(np.sum(np.abs(yaw_off) > 1e-3)) == 2 and np.abs(yaw_off).max() <= np.radians(60) + 1e-6
+    assert episode_kinds(8, cov, 4).count("yaw") == 2
+
+
+def test_wall_endpoints_lie_in_the_band_on_one_side(rt):
+    import torch
+
+    from cmrl_ti.config import Config
+    from cmrl_ti.sim.scene import generate_pool
+    from cmrl_ti.sim.scene_batch import pack_scenes
+    from cmrl_ti.sim.world import World
+
+    cfg = Config(num_envs=64)
+    world = World(cfg, pack_scenes(generate_pool(cfg, 2, 0)))
+    start, goal = world.sample_endpoints(torch.zeros(64, dtype=torch.long), x_band_m=(7.5, 9.3))
+    moved = (start[:, 0].abs() >= 7.5) & (goal[:, 0].abs() >= 7.5)  # the rest fell back to the scene's own
+    assert moved.float().mean() > 0.5
+    assert (start[moved, 0].abs() <= 9.3).all() and (torch.sign(start[moved, 0]) == torch.sign(goal[moved, 0])).all()
+    assert {1.0, -1.0} == set(torch.sign(start[moved, 0]).tolist())

@@ -233,3 +233,51 @@ def test_plan_cache_returns_the_identical_plan(tmp_path):
     entry.write_bytes(b"not a plan")
     cached_plan(spec, cfg, tmp_path, build)
     assert len(calls) == 2
+
+
+def test_single_obstacle_plan_puts_one_cylinder_on_the_line():
+    from cmrl_ti.config import Config
+    from cmrl_ti.evaluate.single_obstacle import build_single_obstacle_plan
+
+    cfg = Config()
+    sop = build_single_obstacle_plan(cfg, flights=1, seed=3, diameters_m=(0.01, 1.0, 5.0), distances_m=(8.0, 20.0),
+                                     offset_fractions=(0.0, 0.5, -0.5))
+    plan = sop.plan
+    assert plan.size == 3 * 2 * 3 and len(plan.scenes) == plan.size
+    body, clearance = cfg.airframe.body_radius_m, cfg.arena.endpoint_clearance_m
+    for f in range(plan.size):
+        cyl = plan.scenes[plan.scene_index[f]].cylinders_m
+        assert cyl.shape == (1, 3) and cyl[0, 2] == sop.diameter_m[f] / 2
+        s, g, c = plan.start_m[f], plan.goal_m[f], cyl[0, :2]
+        u = (g - s)[:2] / np.linalg.norm((g - s)[:2])
+        along = float(np.dot(c - s[:2], u))
+        across = float(u[0] * (c - s[:2])[1] - u[1] * (c - s[:2])[0])  # positive: left of the line
+        assert along == pytest.approx(sop.distance_m[f], abs=1e-9)
+        assert across == pytest.approx(sop.offset_m[f], abs=1e-9)
+        assert abs(across) < cyl[0, 2] + body  # a straight flight would hit it
+        for p in (s, g):
+            assert np.hypot(*(p[:2] - c)) - cyl[0, 2] >= clearance
+        assert plan.shortest_path_m[f] > np.linalg.norm(g - s)  # the path has to go around
+    with pytest.raises(ValueError, match="closer than arena.endpoint_clearance_m"):
+        build_single_obstacle_plan(cfg, flights=1, diameters_m=(5.0,), distances_m=(3.0,), offset_fractions=(0.0,))
+
+
+def test_single_obstacle_summary_counts_per_diameter(tmp_path):
+    from cmrl_ti.config import Config
+    from cmrl_ti.evaluate.single_obstacle import (
+        build_single_obstacle_plan,
+        format_single_obstacle,
+        summarize_single_obstacle,
+        write_single_obstacle,
+    )
+
+    sop = build_single_obstacle_plan(Config(), flights=2, diameters_m=(0.01, 5.0), distances_m=(8.0,),
+                                     offset_fractions=(0.0,))
+    rows = [row(policy="p", flight=f, outcome="arrive" if sop.diameter_m[f] < 1 or f % 2 else "collision")
+            for f in range(sop.plan.size)]
+    summary = summarize_single_obstacle(sop, rows, ["p"])
+    assert summary["policies"]["p"]["by_diameter"]["0.01"]["success"] == 1.0
+    assert summary["policies"]["p"]["by_diameter"]["5"]["success"] == 0.5
+    assert "| 1 cm | 1.00 |" in format_single_obstacle(summary)
+    paths = write_single_obstacle(tmp_path, summary, rows)
+    assert all(p.is_file() for p in paths.values())

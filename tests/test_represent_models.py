@@ -13,7 +13,15 @@ import torch
 from cmrl_ti.config import CAMERA_PROFILES, MemoryConfig, VAEConfig
 from cmrl_ti.represent.encoder import FrozenEncoder
 from cmrl_ti.represent.memory import Memory, memory_loss
-from cmrl_ti.represent.training import cut_windows, load_vae, split_by_episode, train_memory, train_vae
+from cmrl_ti.represent.training import (
+    _episode_pass,
+    cut_episode_chunks,
+    cut_windows,
+    load_vae,
+    split_by_episode,
+    train_memory,
+    train_vae,
+)
 from cmrl_ti.represent.vae import VAE, conv_plan, normalize_depth, vae_loss
 
 CPU = CAMERA_PROFILES["cpu"]
@@ -210,6 +218,48 @@ class TestWindows:
         with pytest.raises(ValueError, match="consecutive"):
             cut_windows(np.zeros(3, int), np.array([0, 1, 3]), 2, 1)
 
+    def test_episode_chunks_cover_whole_episodes(self):
+        episode = np.r_[np.full(23, 4), np.full(9, 1)]
+        step = np.r_[np.arange(23), np.arange(9)]
+        ch = cut_episode_chunks(episode, step, 8, 3)
+        assert ch.now_idx.shape == (2, 3, 8) and ch.episode.tolist() == [1, 4]  # ceil(23 / 8) chunks each
+        long = ch.episode.tolist().index(4)
+        flat = ch.now_idx[long].reshape(-1)
+        assert step[flat[:23]].tolist() == list(range(23)) and ch.now_valid[long].sum() == 23
+        # The state is carried, so the past target is valid from step T on, across chunk boundaries too.
+        pv = ch.past_valid[long].reshape(-1)
+        assert pv.tolist() == [False] * 3 + [True] * 20 + [False]
+        assert (step[ch.past_idx[long].reshape(-1)[3:23]] == np.arange(20)).all()
+        assert ch.now_valid[1 - long].sum() == 9 and ch.past_valid[1 - long].sum() == 6
+
+    def test_carried_chunks_equal_one_full_sequence(self):
+        """Chunked evaluation with the state carried gives the loss of the whole episode in one pass."""
+        torch.manual_seed(0)
+        raw = torch.from_numpy(rectangles(2 * 29, 32, seed=3))
+        episode = np.repeat([0, 1], 29)
+        step = np.tile(np.arange(29), 2)
+        vae = VAE(32, 32, 8).requires_grad_(False).eval()
+        model = Memory(8, 12).eval()
+        with torch.inference_mode():
+            mu = vae.encode_mu(normalize_depth(raw, 10.0)[:, None])
+        rows = torch.arange(2)
+
+        def losses(chunk: int) -> np.ndarray:
+            ch = cut_episode_chunks(episode, step, chunk, 4)
+            t = {"now": torch.from_numpy(ch.now_idx), "past": torch.from_numpy(ch.past_idx),
+                 "pv": torch.from_numpy(ch.past_valid), "nv": torch.from_numpy(ch.now_valid)}
+            with torch.inference_mode():
+                return _episode_pass(model, vae, mu, mu, raw, t, rows, None, 10.0, torch.device("cpu"))
+
+        full, chunked = losses(29), losses(5)
+        assert full[1] == chunked[1] == 2 * 25 and full[3] == chunked[3] == 58
+        np.testing.assert_allclose(chunked, full, rtol=1e-5)
+        # Windows from a zero state would not: the state matters.
+        with torch.inference_mode():
+            h_full = model(mu[None, :29])[0][0, -1]
+            h_cold = model(mu[None, 24:29])[0][0, -1]
+        assert not torch.allclose(h_full, h_cold, atol=1e-4)
+
     def test_split_by_episode(self):
         episode = np.repeat(np.arange(10), 4)
         train, val = split_by_episode(episode, 0.2, seed=1)
@@ -357,7 +407,16 @@ def test_train_vae_and_memory_end_to_end(tmp_path):
     mm = train_memory(raw, ca, episode, step, tmp_path / "vae" / "vae.pt", 10.0, mcfg, tmp_path / "mem",
                       progress=False, val_fraction=0.25)
     assert (tmp_path / "mem" / "memory.pt").is_file() and np.isfinite(mm["best_val_loss"])
-    assert mm["train_windows"] == 9 and mm["val_windows"] == 3  # 16-step episodes: windows at 0, 5, 8
+    assert mm["carry_state"] and mm["train_episodes"] == 3 and mm["val_episodes"] == 1
+    windowed = train_memory(raw, ca, episode, step, tmp_path / "vae" / "vae.pt", 10.0,
+                            dataclasses.replace(mcfg, carry_state=False), tmp_path / "mem-w", progress=False,
+                            val_fraction=0.25)
+    assert windowed["train_windows"] == 9  # 16-step episodes: windows at 0, 5, 8
+    assert windowed["best_val_loss"] != mm["best_val_loss"] and np.isfinite(windowed["best_val_loss"])
+    short = train_memory(raw, ca, episode, step, tmp_path / "vae" / "vae.pt", 10.0,
+                         dataclasses.replace(mcfg, max_epochs=50, patience=50, time_budget_s=1e-3), tmp_path / "mem-b",
+                         progress=False, val_fraction=0.25)
+    assert short["epochs"] == 1 and short["stopped_by"] == "time_budget"
     enc = FrozenEncoder.from_checkpoints(tmp_path / "vae" / "vae.pt", tmp_path / "mem" / "memory.pt", variant="cmrl")
     assert enc.feature_dim == 16 and enc.horizon_steps == 3
     assert enc(torch.from_numpy(raw[:3]), torch.ones(3, dtype=torch.bool)).shape == (3, 16)

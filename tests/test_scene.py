@@ -244,3 +244,21 @@ def test_generate_pool_is_reproducible_with_distinct_scenes():
     assert len({s.to_json_text() for s in pool}) == 4
     assert generate_pool(cfg, 2, seed=2, progress=True) == pool[:2]
     assert generate_scene("large", 4.0, pool[1].seed) == pool[1]
+
+
+def test_density_range_pool_honours_its_range():
+    from cmrl_ti.sim.scene import pool_radii_m
+
+    cfg = dataclasses.replace(Config(), scene=SceneConfig(radius_range_m=(2.0, 4.0)))
+    radii = pool_radii_m(cfg, 200, seed=1)
+    assert radii.min() >= 2.0 and radii.max() <= 4.0 and radii.min() < 2.2 and radii.max() > 3.8
+    assert np.array_equal(pool_radii_m(cfg, 20, seed=1), radii[:20])  # a prefix does not depend on the count
+    pool = generate_pool(cfg, 6, seed=1)
+    assert [s.radius_m for s in pool] == radii[:6].tolist()
+    for s in pool:  # every layout keeps its own spacing
+        c = s.cylinders_m[:, :2]
+        d = np.hypot(*(c[:, None] - c[None]).transpose(2, 0, 1))[np.triu_indices(len(c), 1)]
+        assert d.min() >= s.radius_m - 1e-6
+    assert np.all(pool_radii_m(Config(), 5, seed=1) == 3.5)  # no range: the preset's radius
+    with pytest.raises(ConfigError, match="radius_range_m"):
+        SceneConfig(radius_range_m=(4.0, 2.0))

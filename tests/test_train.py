@@ -304,3 +304,27 @@ def test_environments_split_evenly_across_ranks_or_not_at_all():
     assert split_envs(512, Ranks(world_size=4, rank=3, local_rank=3)) == 128
     with pytest.raises(ValueError, match="multiple of 3"):
         split_envs(512, Ranks(world_size=3))
+
+
+def test_select_best_picks_the_highest_validation_success_ties_to_later():
+    from cmrl_ti.train.ppo import select_best
+
+    curve = [{"iteration": i, "success_mean": s} for i, s in
+             zip((0, 25, 50, 75, 100, 125), (0.0, 0.6, 0.95, 0.9, 0.95, 0.7))]
+    assert curve[select_best(curve)]["iteration"] == 100
+    assert select_best(curve[:3]) == 2 and select_best([]) is None
+
+
+def test_final_stage_exports_the_best_evaluated_actor(cmrl_run):
+    import csv
+
+    _, _, pipe, run = cmrl_run
+    final = run["stages"]["final"]
+    with open(pipe.out_dir / "curve.csv") as f:
+        curve = [{"iteration": int(r["iteration"]), "success_mean": float(r["success_mean"])} for r in csv.DictReader(f)]
+    from cmrl_ti.train.ppo import select_best
+
+    chosen = curve[select_best(curve)]
+    assert final["best_iteration"] == chosen["iteration"] and final["best_success_mean"] == chosen["success_mean"]
+    folder = pipe.out_dir / "final" / "best" / f"iteration-{chosen['iteration']:05d}"
+    assert (pipe.out_dir / "final" / "actor.pt").read_bytes() == (folder / "actor.pt").read_bytes()

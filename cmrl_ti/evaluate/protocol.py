@@ -6,8 +6,10 @@ each with its shortest collision-free path (for the path-excess and goal-velocit
 pure function of (protocol, seed, arena, body radius), so every policy flies the identical scenes, starts and
 goals, on any machine.
 
-Named protocols: ``full`` (8 repetitions x 500 flights), ``quick`` (2 x 50) and ``training`` (the paper's
-periodic check during training: nominal preset at its training radius, 6 x 20).
+Named protocols: ``full`` (8 repetitions x 500 flights), ``quick`` (2 x 50), ``training`` (the paper's
+periodic check during training: nominal preset at its training radius, 6 x 20) and ``validation`` (nominal-size
+obstacles at several densities, :data:`VALIDATION_RADII_M`, 2 x 20 each: model selection that never sees a
+test preset).
 """
 
 from __future__ import annotations
@@ -21,8 +23,12 @@ from ..config import TEST_PRESETS, ArenaConfig, Config, scene_preset
 from ..sim.paths import shortest_path_length_m
 from ..sim.scene import Scene, derive_seed, generate_scene
 
-PROTOCOLS: dict[str, tuple[int, int]] = {"full": (8, 500), "quick": (2, 50), "training": (6, 20)}
+PROTOCOLS: dict[str, tuple[int, int]] = {"full": (8, 500), "quick": (2, 50), "training": (6, 20),
+                                         "validation": (2, 20)}
 """Protocol name -> (repetitions, flights per repetition)."""
+VALIDATION_RADII_M: tuple[float, ...] = (2.0, 2.5, 3.0, 3.5)
+"""Poisson radii of the ``validation`` protocol (nominal diameters), dense to sparse: denser than the paper's
+single training radius, since the test presets' free gaps reach down to about 2 m."""
 
 
 @dataclass(frozen=True)
@@ -57,13 +63,16 @@ def parse_presets(text: str) -> tuple[str, ...]:
 
 def make_protocol(name: str, presets: Sequence[str] = TEST_PRESETS, seed: int = 0, *,
                   repetitions: int | None = None, flights: int | None = None) -> ProtocolSpec:
-    """A named protocol over ``presets`` (the training protocol flies nominal at its training radius only)."""
+    """A named protocol over ``presets`` (``training`` and ``validation`` fly nominal only)."""
     if name not in PROTOCOLS:
         raise ValueError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got {name!r}")
     reps, n = PROTOCOLS[name]
     if name == "training":
         presets = ("nominal",)
         radii = {"nominal": (scene_preset("nominal").default_radius_m,)}
+    elif name == "validation":
+        presets = ("nominal",)
+        radii = {"nominal": VALIDATION_RADII_M}
     else:
         radii = {p: scene_preset(p).density_radii_m for p in presets}
     return ProtocolSpec(name=name, presets=tuple(presets), radii_m=radii, repetitions=repetitions or reps,

@@ -171,8 +171,41 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> DepthDataset:
                         scene_seed=cat["scene_seed"], manifest=manifest)
 
 
+EPISODE_KINDS = ("plain", "noisy", "yaw", "wall")
+"""Kinds of recorded episodes (see ``train/settings.py:CoverageConfig``)."""
+
+
+def episode_kinds(episodes: int, coverage, seed: int = 0) -> list[str]:
+    """The kind of each of ``episodes`` episodes: ``round(fraction x episodes)`` of each non-plain kind, the rest
+    plain, in a seeded random order (so that every kind is spread over the recording). ``coverage`` None:
+    all plain."""
+    if coverage is None:
+        return ["plain"] * episodes
+    counts = {k: int(round(getattr(coverage, f"{k}_fraction") * episodes)) for k in EPISODE_KINDS[1:]}
+    kinds = [k for k, n in counts.items() for _ in range(n)][:episodes]
+    kinds += ["plain"] * (episodes - len(kinds))
+    return [kinds[i] for i in np.random.default_rng(seed).permutation(episodes)]
+
+
+def _start_kind(world, env_ids: torch.Tensor, kinds: list[str], coverage) -> None:
+    """Reset ``env_ids`` as episodes of ``kinds`` (one each): wall endpoints, or a yaw offset after the reset."""
+    if len(env_ids) == 0:
+        return
+    wall = torch.tensor([k == "wall" for k in kinds], device=world.device)
+    world.reset(env_ids)
+    if bool(wall.any()):
+        ids = env_ids[wall]
+        start, goal = world.sample_endpoints(world.env_scene[ids].long(), x_band_m=coverage.wall_band_m)
+        world.reset(ids, world.env_scene[ids].long(), start_m=start, goal_m=goal)
+    yaw = torch.tensor([k == "yaw" for k in kinds], device=world.device)
+    if bool(yaw.any()):
+        ids = env_ids[yaw]
+        u = torch.rand((len(ids),), generator=world.generator, device=world.device) * 2 - 1
+        world.euler_rad[ids, 2] += u * float(np.radians(coverage.yaw_offset_max_deg))
+
+
 def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_steps: int | None = None,
-            progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+            progress: Callable[[int], None] | None = None, coverage=None, seed: int = 0) -> dict[str, Any]:
     """Record ``episodes`` whole episodes from the parallel environments of ``world``.
 
     Exactly ``episodes`` episodes are started and every one is flown to its end (no new episode starts once
@@ -186,6 +219,9 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
         writer: Destination.
         max_steps: Episode time limit in steps (default: the configuration's).
         progress: Called with 1 for every recorded episode.
+        coverage: A ``CoverageConfig`` (the mix of episode kinds, :func:`episode_kinds`), or None: the
+            policy's own flights only. The returned manifest counts the kinds under ``"kinds"``.
+        seed: Seed of the kinds' order and of the action noise.
     """
     from ..sim import dynamics
     from ..task import navigation
@@ -193,17 +229,27 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
     cfg = world.cfg
     n = world.num_envs
     limit = int(max_steps or cfg.max_episode_steps)
+    kinds = episode_kinds(episodes, coverage, seed)
+    noise_gen = torch.Generator(device=world.device).manual_seed(seed + 1)
     world.reset()
-    if hasattr(policy, "reset"):
-        policy.reset(torch.ones(n, dtype=torch.bool, device=world.device))
     active = torch.arange(n, device=world.device) < episodes
     started = int(active.sum())
+    env_kind = kinds[:started] + ["plain"] * (n - started)
+    _start_kind(world, torch.arange(started, device=world.device), env_kind[:started], coverage)
+    if hasattr(policy, "reset"):
+        policy.reset(torch.ones(n, dtype=torch.bool, device=world.device))
+    noisy = torch.tensor([k == "noisy" for k in env_kind], device=world.device)
+    noise_std = float(coverage.action_noise_std) if coverage is not None else 0.0
+    kind_counts = {k: 0 for k in EPISODE_KINDS}
     buffers: list[dict[str, list]] = [{"raw": [], "ca": [], "state": [], "action": []} for _ in range(n)]
     recorded = 0
     while recorded < episodes:
         depth = world.render()
         state = navigation.observation(world, cfg.reward)
         actions = torch.where(active[:, None], policy(depth, state), torch.zeros_like(state[:, :4]))
+        if noise_std > 0 and bool(noisy.any()):
+            eps = torch.randn(actions.shape, generator=noise_gen, device=world.device) * noise_std
+            actions = torch.where(noisy[:, None], (actions + eps).clamp(-1.0, 1.0), actions)
         ca_m = ca(depth)
         raw_np, ca_np = depth.cpu().numpy(), ca_m.cpu().numpy()
         st_np, act_np = state.cpu().numpy(), actions.detach().cpu().numpy()
@@ -219,21 +265,26 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
         ids = ended.nonzero().flatten()
         for e in ids.tolist():
             b = buffers[e]
-            seed = int(world.scenes.scenes[int(world.env_scene[e])].seed) if world.scenes.scenes else 0
+            scene_seed = int(world.scenes.scenes[int(world.env_scene[e])].seed) if world.scenes.scenes else 0
             writer.add_episode(np.stack(b["raw"]), np.stack(b["ca"]), np.stack(b["state"]), np.stack(b["action"]),
-                               seed)
+                               scene_seed)
             recorded += 1
+            kind_counts[env_kind[e]] += 1
             if progress is not None:
                 progress(1)
             buffers[e] = {"raw": [], "ca": [], "state": [], "action": []}
         if len(ids):
             restart = ids[: max(0, episodes - started)]
+            new_kinds = kinds[started:started + len(restart)]
             started += len(restart)
             active[ids] = False
             active[restart] = True
-            world.reset(restart)
+            for e, k in zip(restart.tolist(), new_kinds):
+                env_kind[e] = k
+                noisy[e] = k == "noisy"
+            _start_kind(world, restart, new_kinds, coverage)
             if hasattr(policy, "reset"):
                 mask = torch.zeros(n, dtype=torch.bool, device=world.device)
                 mask[restart] = True
                 policy.reset(mask)
-    return writer.close()
+    return {**writer.close(), "kinds": kind_counts}

@@ -36,7 +36,7 @@ from .checkpoint import with_hash
 from .memory import MEMORY_FORMAT, Memory, load_memory, memory_loss
 from .vae import VAE, VAE_FORMAT, atomic_save, load_vae, normalize_depth, vae_loss
 
-__all__ = ["cut_windows", "load_memory", "load_vae", "split_by_episode", "train_memory", "train_vae", "Windows"]
+__all__ = ["cut_episode_chunks", "cut_windows", "EpisodeChunks", "load_memory", "load_vae", "split_by_episode", "train_memory", "train_vae", "Windows"]
 GRID_IMAGES = 8
 """Validation frames shown in the TensorBoard image grid."""
 EVAL_BATCH = 256
@@ -129,6 +129,55 @@ def cut_windows(episode: np.ndarray, step: np.ndarray, sequence_length: int, hor
     cat = {k: np.concatenate(v) for k, v in out.items()}
     return Windows(now_idx=cat["now"], past_idx=cat["past"], past_valid=cat["pv"], now_valid=cat["nv"],
                    episode=cat["ep"], start_step=cat["start"])
+
+
+@dataclass(frozen=True)
+class EpisodeChunks:
+    """Whole episodes cut into consecutive chunks, for truncated BPTT with the LSTM state carried from one
+    chunk to the next. Index arrays have Shape: (E, C, L) (episode, chunk, position) unless noted."""
+
+    now_idx: np.ndarray
+    """Frame of each position (padding repeats the episode's last frame)."""
+    past_idx: np.ndarray
+    """Frame T steps earlier in the same episode; arbitrary where invalid."""
+    past_valid: np.ndarray
+    """True where the frame T steps earlier exists (absolute step >= T): the carried state has seen it."""
+    now_valid: np.ndarray
+    """False on the padding after an episode's end."""
+    episode: np.ndarray
+    """Shape: (E,), the episode id of each row."""
+
+
+def cut_episode_chunks(episode: np.ndarray, step: np.ndarray, chunk_length: int, horizon_steps: int) -> EpisodeChunks:
+    """Cut every episode into ``ceil(max_len / chunk_length)`` consecutive chunks (shorter episodes padded).
+
+    Run through a row's chunks in order with the LSTM state carried, this is the whole episode from its first
+    step, as the policy runs it: step 500 sees the state of steps 0-499, and the past target at step k is
+    valid wherever ``k >= T`` in the episode, not only inside one window.
+    """
+    L, T = int(chunk_length), int(horizon_steps)
+    if L < 1 or T < 1:
+        raise ValueError(f"chunk_length and horizon_steps must be >= 1, got {L}, {T}")
+    order = np.lexsort((step, episode))
+    ep_sorted, st_sorted = episode[order], step[order]
+    cuts = np.flatnonzero(np.diff(ep_sorted)) + 1
+    bounds = list(zip(np.r_[0, cuts], np.r_[cuts, ep_sorted.size]))
+    longest = max(b - a for a, b in bounds)
+    c = -(-longest // L)
+    pos = np.arange(c * L)
+    rows = {k: [] for k in ("now", "past", "pv", "nv")}
+    for a, b in bounds:
+        if np.any(np.diff(st_sorted[a:b]) != 1):
+            raise ValueError(f"episode {ep_sorted[a]}: steps must be consecutive without duplicates")
+        n = b - a
+        rows["now"].append(order[a + np.minimum(pos, n - 1)])
+        rows["past"].append(order[a + np.clip(pos - T, 0, n - 1)])
+        rows["nv"].append(pos < n)
+        rows["pv"].append((pos >= T) & (pos < n))
+    shape = (len(bounds), c, L)
+    return EpisodeChunks(now_idx=np.stack(rows["now"]).reshape(shape), past_idx=np.stack(rows["past"]).reshape(shape),
+                         past_valid=np.stack(rows["pv"]).reshape(shape), now_valid=np.stack(rows["nv"]).reshape(shape),
+                         episode=np.array([ep_sorted[a] for a, _ in bounds]))
 
 
 def _frames(depth: torch.Tensor, idx: torch.Tensor, max_range_m: float, flip: torch.Tensor | None,
@@ -225,6 +274,7 @@ def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_
     meta = {"height_px": h, "width_px": w, "latent_dim": cfg.latent_dim, "max_range_m": float(max_range_m),
             **(meta_extra or {})}
     best: dict[str, Any] = {"loss": float("inf"), "epoch": -1}
+    stopped_by = "max_epochs"
     with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, _progress(progress) as bar:
         vae = VAE(h, w, cfg.latent_dim)
         if init_state_dict is not None:
@@ -270,10 +320,15 @@ def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_
                 stale += 1
             bar.update(task, advance=1, info=f"train {train['loss']:.1f}  val {val['loss']:.1f}  lr {lr:.1e}")
             if stale >= cfg.patience:
+                stopped_by = "patience"
+                break
+            if time.perf_counter() - t0 > cfg.time_budget_s:
+                stopped_by = "time_budget"
                 break
     return {"best_val_loss": best["loss"], "best_epoch": best["epoch"], "val_recon": best["recon"],
             "val_kl": best["kl"], "val_recon_mse_m2": best["recon"] / (h * w) * max_range_m ** 2,
-            "epochs": epoch + 1, "wall_s": time.perf_counter() - t0, "train_frames": len(train_idx),
+            "epochs": epoch + 1, "wall_s": time.perf_counter() - t0, "stopped_by": stopped_by,
+            "train_frames": len(train_idx),
             "val_frames": len(val_idx), "train_episodes": len(train_ep), "val_episodes": len(val_ep),
             "path": str(path)}
 
@@ -294,15 +349,45 @@ def _encode_all(vae: VAE, depth: torch.Tensor, max_range_m: float, flip: bool, d
 
 
 def _memory_batch(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tensor, tgt: torch.Tensor,
-                  win: dict[str, torch.Tensor], b: torch.Tensor, flip: torch.Tensor | None, max_range_m: float,
-                  device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    now_idx, past_idx = win["now"][b], win["past"][b]
+                  now_idx: torch.Tensor, past_idx: torch.Tensor, past_valid: torch.Tensor, now_valid: torch.Tensor,
+                  flip: torch.Tensor | None, max_range_m: float, device: torch.device, state=None):
+    """Loss of one batch of sequences (index arrays Shape: (B, L)) from ``state``: ``(total, past, now, state)``."""
     mu_seq = mu[now_idx] if flip is None else torch.where(flip.to(device)[:, None, None], mu_flip[now_idx], mu[now_idx])
-    _, z_past, z_now, _ = model(mu_seq)
+    _, z_past, z_now, state = model(mu_seq, state)
     t_now = _frames(tgt, now_idx, max_range_m, flip, device)
     t_past = _frames(tgt, past_idx, max_range_m, flip, device)
-    return memory_loss(vae.decode, z_past, z_now, t_past, t_now, win["pv"][b].to(device),
-                       now_valid_mask=win["nv"][b].to(device))
+    total, past, now = memory_loss(vae.decode, z_past, z_now, t_past, t_now, past_valid.to(device),
+                                   now_valid_mask=now_valid.to(device))
+    return total, past, now, state
+
+
+def _episode_pass(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tensor, tgt: torch.Tensor,
+                  ch: dict[str, torch.Tensor], rows: torch.Tensor, flip: torch.Tensor | None, max_range_m: float,
+                  device: torch.device, opt: torch.optim.Optimizer | None = None) -> np.ndarray:
+    """Run episodes ``rows`` of ``ch`` through their chunks in order, the LSTM state carried (detached between
+    chunks: truncated BPTT); with ``opt``, one update per chunk. Returns the sums ``[past SSE, past steps,
+    now SSE, now steps]`` (frames summed over pixels, normalised units)."""
+    sums, state = np.zeros(4), None
+    for c in range(ch["now"].shape[1]):
+        nv = ch["nv"][rows, c]
+        if not bool(nv.any()):
+            break
+        pv = ch["pv"][rows, c] & nv
+        total, past, now, state = _memory_batch(model, vae, mu, mu_flip, tgt, ch["now"][rows, c], ch["past"][rows, c],
+                                                pv, nv, flip, max_range_m, device, state)
+        if opt is not None:
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            opt.step()
+        state = tuple(x.detach() for x in state)
+        n_past, n_now = int(pv.sum()), int(nv.sum())
+        sums += np.array([past.item() * n_past, n_past, now.item() * n_now, n_now])
+    return sums
+
+
+def _episode_losses(sums: np.ndarray) -> dict[str, float]:
+    past, now = float(sums[0] / max(sums[1], 1)), float(sums[2] / max(sums[3], 1))
+    return {"loss": past + now, "past": past, "now": now}
 
 
 def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, step: np.ndarray,
@@ -335,16 +420,21 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
     raw = torch.from_numpy(np.ascontiguousarray(raw_m, dtype=np.float32))
     tgt = torch.from_numpy(np.ascontiguousarray(target_m, dtype=np.float32))
     mu, mu_flip = (_encode_all(vae, raw, max_range_m, f, device) for f in (False, True))
+    chunks = cut_episode_chunks(episode, step, cfg.sequence_length, cfg.horizon_steps)
+    ch = {"now": torch.from_numpy(chunks.now_idx), "past": torch.from_numpy(chunks.past_idx),
+          "pv": torch.from_numpy(chunks.past_valid), "nv": torch.from_numpy(chunks.now_valid)}
     windows = cut_windows(episode, step, cfg.sequence_length, cfg.horizon_steps)
     win = {"now": torch.from_numpy(windows.now_idx), "past": torch.from_numpy(windows.past_idx),
            "pv": torch.from_numpy(windows.past_valid), "nv": torch.from_numpy(windows.now_valid)}
     train_ep, val_ep = split_by_episode(episode, val_fraction, seed)
-    train_w, val_w = _idx(windows.episode, train_ep), _idx(windows.episode, val_ep)
+    train_rows, val_rows = _idx(chunks.episode, train_ep), _idx(chunks.episode, val_ep)
+    train_w = _idx(windows.episode, train_ep)
     path = out_dir / "memory.pt"
     meta = {"latent_dim": vae.latent_dim, "hidden_dim": cfg.hidden_dim, "horizon_steps": cfg.horizon_steps,
-            "sequence_length": cfg.sequence_length, "height_px": h, "width_px": w, "max_range_m": float(max_range_m),
-            "vae_sha256": sha256_file(vae_path), "vae_meta": vmeta}
+            "sequence_length": cfg.sequence_length, "carry_state": cfg.carry_state, "height_px": h, "width_px": w,
+            "max_range_m": float(max_range_m), "vae_sha256": sha256_file(vae_path), "vae_meta": vmeta}
     best: dict[str, Any] = {"loss": float("inf"), "epoch": -1, "past": float("nan"), "now": float("nan")}
+    stopped_by = "max_epochs"
     with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, _progress(progress) as bar:
         model = Memory(vae.latent_dim, cfg.hidden_dim)
         if init_state_dict is not None:
@@ -356,25 +446,34 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
         stale, epoch = 0, 0
         for epoch in range(cfg.max_epochs):
             model.train()
-            perm = train_w[torch.randperm(len(train_w), generator=gen)]
-            sums = np.zeros(3)
-            for i in range(0, len(perm), cfg.batch_size):
-                b = perm[i:i + cfg.batch_size]
-                flip = torch.rand(len(b), generator=gen) < 0.5
-                total, past, now = _memory_batch(model, vae, mu, mu_flip, tgt, win, b, flip, max_range_m, device)
-                opt.zero_grad(set_to_none=True)
-                total.backward()
-                opt.step()
-                sums += len(b) * np.array([total.item(), past.item(), now.item()])
-            train = dict(zip(("loss", "past", "now"), (float(v) for v in sums / len(perm))))
+            if cfg.carry_state:  # truncated BPTT through whole episodes, batch_size episodes at a time
+                perm = train_rows[torch.randperm(len(train_rows), generator=gen)]
+                sums = np.zeros(4)
+                for i in range(0, len(perm), cfg.batch_size):
+                    b = perm[i:i + cfg.batch_size]
+                    flip = torch.rand(len(b), generator=gen) < 0.5  # a whole episode mirrored
+                    sums += _episode_pass(model, vae, mu, mu_flip, tgt, ch, b, flip, max_range_m, device, opt)
+                train = _episode_losses(sums)
+            else:  # independent windows from a zero state (the release's way)
+                perm = train_w[torch.randperm(len(train_w), generator=gen)]
+                wsums = np.zeros(3)
+                for i in range(0, len(perm), cfg.batch_size):
+                    b = perm[i:i + cfg.batch_size]
+                    flip = torch.rand(len(b), generator=gen) < 0.5
+                    total, past, now, _ = _memory_batch(model, vae, mu, mu_flip, tgt, win["now"][b], win["past"][b],
+                                                        win["pv"][b], win["nv"][b], flip, max_range_m, device)
+                    opt.zero_grad(set_to_none=True)
+                    total.backward()
+                    opt.step()
+                    wsums += len(b) * np.array([total.item(), past.item(), now.item()])
+                train = dict(zip(("loss", "past", "now"), (float(v) for v in wsums / len(perm))))
             model.eval()
-            vsums = np.zeros(3)
+            # Held out as the policy runs it: whole episodes from their first step, the state carried throughout.
             with torch.inference_mode():
-                for i in range(0, len(val_w), cfg.batch_size):
-                    b = val_w[i:i + cfg.batch_size]
-                    out = _memory_batch(model, vae, mu, mu_flip, tgt, win, b, None, max_range_m, device)
-                    vsums += len(b) * np.array([float(v) for v in out])
-            val = dict(zip(("loss", "past", "now"), (float(v) for v in vsums / len(val_w))))
+                vsums = sum((_episode_pass(model, vae, mu, mu_flip, tgt, ch, val_rows[i:i + cfg.batch_size], None,
+                                           max_range_m, device) for i in range(0, len(val_rows), cfg.batch_size)),
+                            np.zeros(4))
+            val = _episode_losses(vsums)
             for k in ("loss", "past", "now"):
                 writer.add_scalar(f"memory/train_{k}", train[k], epoch)
                 writer.add_scalar(f"memory/val_{k}", val[k], epoch)
@@ -390,7 +489,12 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
                 stale += 1
             bar.update(task, advance=1, info=f"train {train['loss']:.1f}  val {val['loss']:.1f}")
             if stale >= cfg.patience:
+                stopped_by = "patience"
+                break
+            if time.perf_counter() - t0 > cfg.time_budget_s:
+                stopped_by = "time_budget"
                 break
     return {"best_val_loss": best["loss"], "best_epoch": best["epoch"], "val_past": best["past"],
-            "val_now": best["now"], "epochs": epoch + 1, "wall_s": time.perf_counter() - t0,
-            "train_windows": len(train_w), "val_windows": len(val_w), "path": str(path)}
+            "val_now": best["now"], "epochs": epoch + 1, "wall_s": time.perf_counter() - t0, "stopped_by": stopped_by,
+            "carry_state": cfg.carry_state, "train_episodes": len(train_rows), "val_episodes": len(val_rows),
+            "train_windows": len(train_w), "path": str(path)}

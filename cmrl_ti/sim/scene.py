@@ -422,8 +422,22 @@ def generate_scene(preset: str, radius_m: float, seed: int, *, arena: ArenaConfi
     raise RuntimeError(f"no solvable {preset} layout (radius {radius_m} m, seed {seed}) in {max_attempts} attempts")
 
 
+def pool_radii_m(cfg: Config, count: int, seed: int) -> np.ndarray:
+    """Poisson radius of each pool scene: ``cfg.scene.resolved_radius_m``, or draws from ``radius_range_m``.
+
+    Scene ``i``'s radius comes from its own generator (``derive_seed(seed, "pool-radius", i)``), so a pool's
+    prefix does not depend on ``count``. Shape: (count,), metres.
+    """
+    rng_range = cfg.scene.radius_range_m
+    if rng_range is None:
+        return np.full(int(count), cfg.scene.resolved_radius_m)
+    lo, hi = rng_range
+    return np.array([np.random.default_rng(derive_seed(seed, "pool-radius", i)).uniform(lo, hi)
+                     for i in range(int(count))])
+
+
 def generate_pool(cfg: Config, count: int, seed: int, *, progress: bool = False) -> list[Scene]:
-    """``count`` scenes of ``cfg.scene.preset`` at ``cfg.scene.resolved_radius_m``.
+    """``count`` scenes of ``cfg.scene.preset``, each at its radius from :func:`pool_radii_m`.
 
     Scene ``i`` uses seed ``derive_seed(seed, "scene-pool", i)``, so pools are reproducible and a pool's
     prefix does not depend on ``count``. ``progress`` shows a rich progress bar on stderr.
@@ -431,12 +445,13 @@ def generate_pool(cfg: Config, count: int, seed: int, *, progress: bool = False)
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 0:
         raise ValueError(f"count must be an integer >= 0, got {count!r}")
     seeds = [derive_seed(seed, "scene-pool", i) for i in range(int(count))]
-    items: Any = seeds
+    radii = pool_radii_m(cfg, int(count), seed)
+    items: Any = list(zip(seeds, radii))
     if progress:
         from rich.console import Console
         from rich.progress import track
 
-        items = track(seeds, description=f"scenes ({cfg.scene.preset})", console=Console(stderr=True))
-    return [generate_scene(cfg.scene.preset, cfg.scene.resolved_radius_m, s, arena=cfg.arena,
+        items = track(items, description=f"scenes ({cfg.scene.preset})", console=Console(stderr=True))
+    return [generate_scene(cfg.scene.preset, float(r), s, arena=cfg.arena,
                            body_radius_m=cfg.airframe.body_radius_m, max_attempts=cfg.scene.max_attempts)
-            for s in items]
+            for s, r in items]

@@ -113,11 +113,22 @@ class World:
         self.lag_s[env_ids] = lo + (hi - lo) * u
 
     def _sample_endpoints(self, scene_ids: torch.Tensor, candidates: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.sample_endpoints(scene_ids, candidates)
+
+    def sample_endpoints(self, scene_ids: torch.Tensor, candidates: int = 16,
+                         x_band_m: tuple[float, float] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Uniform starts and goals in their areas, the first of ``candidates`` draws that keeps the clearance
-        to every cylinder of the scene (falls back to the scene's own endpoint when none does)."""
+        to every cylinder of the scene (falls back to the scene's own endpoint when none does).
+
+        ``x_band_m = (lo, hi)``: start and goal instead both get ``|x|`` in ``[lo, hi]`` on one side of the room
+        (drawn per environment), a flight along a side wall. Shapes: (M, 3) each.
+        """
         arena = self.cfg.arena
         cyl = self.scenes.cylinders_m[scene_ids]                                   # (M, K, 3)
         valid = torch.arange(cyl.shape[1], device=self.device)[None] < self.scenes.counts[scene_ids, None]
+        if x_band_m is not None:  # one side of the room per environment, shared by its start and goal
+            side = torch.where(torch.rand((len(scene_ids), 1), generator=self.generator, device=self.device) < 0.5,
+                               -1.0, 1.0)
         out = []
         for lo, hi, fallback in ((arena.start_min_m, arena.start_max_m, self.scenes.start_m),
                                  (arena.goal_min_m, arena.goal_max_m, self.scenes.goal_m)):
@@ -125,6 +136,9 @@ class World:
             hi_t = torch.tensor(hi, device=self.device)
             u = torch.rand((len(scene_ids), candidates, 3), generator=self.generator, device=self.device)
             pts = lo_t + (hi_t - lo_t) * u                                          # (M, C, 3)
+            if x_band_m is not None:
+                band = x_band_m[0] + (x_band_m[1] - x_band_m[0]) * u[..., 0]
+                pts = torch.cat([(side * band)[..., None], pts[..., 1:]], dim=-1)
             gap = torch.cdist(pts[..., :2], cyl[..., :2]) - cyl[:, None, :, 2]        # (M, C, K)
             gap = torch.where(valid[:, None, :], gap, torch.inf)
             ok = gap.min(-1).values >= arena.endpoint_clearance_m if cyl.shape[1] else torch.ones(pts.shape[:2], dtype=torch.bool, device=self.device)

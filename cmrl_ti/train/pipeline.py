@@ -57,7 +57,7 @@ def stage_keys(cfg: Config) -> dict[str, str]:
     initial = _hash("initial", world, d["train"]["ppo"], d["train"]["initial"], d["num_envs"], d["seed"],
                     d["represent"]["vae"]["latent_dim"], d["represent"]["memory"]["hidden_dim"])
     dataset = _hash("dataset", initial, d["train"]["collect_episodes"], d["train"]["collect_envs"],
-                    d["represent"]["ca"])
+                    d["represent"]["ca"], d["train"]["coverage"])
     keys = {"initial": f"initial-{initial}", "dataset": f"dataset-{dataset}"}
     for target in ("ca", "raw"):
         vae = _hash("vae", target, dataset, d["represent"]["vae"])
@@ -107,11 +107,13 @@ class Pipeline:
         device: Torch device (the runtime's).
         progress: Show rich progress bars.
         log: Called with one line per stage event.
+        encoder_from: A saved encoder folder (a policy's ``encoder/``) to train the final policy on: stages 1-3
+            are then skipped and this representation is used as it is.
     """
 
     def __init__(self, cfg: Config, variant: str, out_dir: str | Path, *, export_dir: str | Path | None = None,
                  shared_dir: str | Path | None = None, device: torch.device | str = "cpu", progress: bool = True,
-                 log: Callable[[str], None] = print) -> None:
+                 log: Callable[[str], None] = print, encoder_from: str | Path | None = None) -> None:
         if variant not in TRAINED_VARIANTS:
             raise ValueError(f"--variant must be one of {', '.join(TRAINED_VARIANTS)}, got {variant!r}")
         self.ranks = distributed.current()
@@ -125,6 +127,7 @@ class Pipeline:
         self.keys = stage_keys(cfg)
         self.target, self.uses_memory = VARIANTS[variant]
         self.progress, self.log = progress and self.ranks.main, log if self.ranks.main else (lambda _: None)
+        self.encoder_from = Path(encoder_from) if encoder_from is not None else None
         self._pool = None
         self._eval_plan = None
 
@@ -177,7 +180,7 @@ class Pipeline:
         if self._eval_plan is None:
             from ..evaluate.protocol import build_plan, make_protocol
 
-            spec = make_protocol("training", seed=self.cfg.seed + self.cfg.train.eval_seed)
+            spec = make_protocol(self.cfg.train.eval_protocol, seed=self.cfg.seed + self.cfg.train.eval_seed)
             self._eval_plan = build_plan(spec, self.cfg, workers=1)
         return self._eval_plan
 
@@ -194,12 +197,22 @@ class Pipeline:
         for stage in STAGES:
             t0 = time.perf_counter()
             rev = git_revision()
-            info = getattr(self, f"_stage_{stage}")(stage in redo)
+            if self.encoder_from is not None and stage in ("initial", "collect", "represent"):
+                info = _on_main(self._given_encoder, stage)
+            else:
+                info = getattr(self, f"_stage_{stage}")(stage in redo)
             info.setdefault("wall_s", time.perf_counter() - t0)
             if not info.get("skipped"):  # a skipped stage reports what it was made with (its stage.json)
                 info.setdefault("git_revision", rev)
             self._record(run, stage, info)
         return run
+
+    def _given_encoder(self, stage: str) -> dict[str, Any]:
+        """Stages 1-3 with ``encoder_from``: nothing to train; the represent stage copies the encoder in."""
+        if stage == "represent":
+            enc = FrozenEncoder.load(self.encoder_from, camera=self.cfg.camera, variant=self.variant)
+            enc.save(self.out_dir / "encoder")
+        return {"skipped": True, "wall_s": 0.0, "encoder_from": str(self.encoder_from)}
 
     def _ppo(self, stage_cfg, encoder: FrozenEncoder, folder: Path, label: str,
              curve_path: Path | None = None) -> dict[str, Any]:
@@ -218,7 +231,7 @@ class Pipeline:
                 bar.update(task, completed=i.iteration, info=f"train success {ts}  eval {es}  {i.fps:,.0f} steps/s")
 
             summary = trainer.run(show)
-        return {**summary, "actor": trainer.actor()}
+        return {**summary, "actor": trainer.best_actor() if stage_cfg.select == "best" else trainer.actor()}
 
     # ------------------------------------------------------------------------------------------------------------------
     def _stage_initial(self, redo: bool) -> dict[str, Any]:
@@ -277,9 +290,11 @@ class Pipeline:
             with _progress(self.progress) as bar:
                 task = bar.add_task("stage 2/5 collect", total=tc.collect_episodes, info="episodes")
                 manifest = collect(world, self.initial_policy(), ca, episodes=tc.collect_episodes, writer=writer,
-                                   progress=lambda k: bar.advance(task, k))
-            self.log(f"dataset: {manifest['episodes']} episodes, {manifest['frames']} frames")
+                                   progress=lambda k: bar.advance(task, k), coverage=tc.coverage, seed=cfg.seed + 2)
+            self.log(f"dataset: {manifest['episodes']} episodes, {manifest['frames']} frames, kinds "
+                     f"{manifest['kinds']}")
             return _finish(folder, {"episodes": manifest["episodes"], "frames": manifest["frames"],
+                                    "kinds": manifest["kinds"],
                                     "folder": str(folder), "wall_s": time.perf_counter() - t0})
 
     def _stage_represent(self, redo: bool) -> dict[str, Any]:

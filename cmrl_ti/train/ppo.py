@@ -38,6 +38,8 @@ from .curves import CURVE, write_curve
 from .settings import PolicyStageConfig
 
 CHECKPOINT = "checkpoint.pt"
+BEST_DIR = "best"
+"""Stage-folder subfolder with the actors of the evaluations that were the best so far when they ran."""
 RANK_SEED_STRIDE = 7919
 """Rank r seeds its streams with ``seed + RANK_SEED_STRIDE * r`` (rank 0: the single-process seed)."""
 
@@ -58,6 +60,14 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2 ** 32)
     torch.manual_seed(seed)
+
+
+def select_best(curve: list[dict[str, Any]]) -> int | None:
+    """Index of the curve row to export: the highest ``success_mean``, ties to the later row (more training,
+    same validated success). ``None`` for an empty curve."""
+    if not curve:
+        return None
+    return max(range(len(curve)), key=lambda i: (float(curve[i]["success_mean"]), i))
 
 
 def _rng_state() -> dict[str, Any]:
@@ -172,6 +182,24 @@ class PPOTrainer:
         if self.curve_path is not None:
             write_curve(self.curve, self.curve_path)
 
+    def best_dir(self, iteration: int) -> Path:
+        """Folder of the actor evaluated at ``iteration`` (kept for every row that was the best when recorded,
+        so that whatever row :func:`select_best` picks after a resume has its actor on disk)."""
+        return self.out_dir / BEST_DIR / f"iteration-{int(iteration):05d}"
+
+    def _save_best(self, row: dict[str, Any]) -> None:
+        folder = self.best_dir(row["iteration"])
+        folder.mkdir(parents=True, exist_ok=True)
+        self.actor().save(folder / "actor.pt", folder / "actor.json")
+
+    def best_actor(self) -> Actor:
+        """The actor of the best evaluation (:func:`select_best`), or the current one without evaluations."""
+        i = select_best(self.curve)
+        if i is None:
+            return self.actor()
+        folder = self.best_dir(self.curve[i]["iteration"])
+        return Actor.load(folder / "actor.pt", folder / "actor.json", self.device).eval()
+
     def parameter_checksum(self) -> float:
         """Sum of every actor and critic weight (equal on all ranks while they train in step)."""
         alg = self.runner.alg
@@ -205,6 +233,8 @@ class PPOTrainer:
         row = {"iteration": self.iteration, "env_steps": self.env_steps,
                "wall_s": self.wall_s, "train_success_rate": train_success, **self.evaluate()}
         self.curve.append(row)
+        if select_best(self.curve) == len(self.curve) - 1:
+            self._save_best(row)
         writer = self.runner.logger.writer
         if writer is not None:
             writer.add_scalar("Eval/success_mean", row["success_mean"], self.iteration)
@@ -285,6 +315,14 @@ class PPOTrainer:
             runner.logger.writer.flush()
         return self.summary()
 
+    def _best_summary(self) -> dict[str, Any]:
+        i = select_best(self.curve)
+        if i is None:
+            return {"best_iteration": None, "best_success_mean": None, "best_success_std": None}
+        row = self.curve[i]
+        return {"best_iteration": int(row["iteration"]), "best_success_mean": float(row["success_mean"]),
+                "best_success_std": float(row["success_std"])}
+
     def summary(self) -> dict[str, Any]:
         """Iterations, steps, wall-clock, mean fps of this session, the last evaluation and the thresholds."""
         def first_reaching(x: float) -> int | None:
@@ -295,4 +333,5 @@ class PPOTrainer:
                 "final_success_mean": self.curve[-1]["success_mean"] if self.curve else None,
                 "final_success_std": self.curve[-1]["success_std"] if self.curve else None,
                 "iterations_to_0.77": first_reaching(0.77), "iterations_to_0.90": first_reaching(0.90),
+                **self._best_summary(),
                 "stopped_early": self.stopped and self.iteration < self.stage.max_iterations}

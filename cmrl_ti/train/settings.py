@@ -104,12 +104,47 @@ class PolicyStageConfig:
     """Iterations between evaluations with the ``training`` protocol (paper Section 5.3: 6 x 20 flights)."""
     checkpoint_every: int = 10
     """Iterations between (atomic) checkpoints."""
+    select: str = "last"
+    """Which actor the stage hands on: ``last`` (the one at the end) or ``best`` (the evaluation with the
+    highest mean success, ties to the later one; see ``train/ppo.py:select_best``)."""
 
     def __post_init__(self) -> None:
+        _check(self.select in ("last", "best"), "select", f"must be last or best, got {self.select!r}")
         _check(self.max_iterations >= 1, "max_iterations", "must be >= 1")
         _check(self.eval_every >= 1, "eval_every", "must be >= 1")
         _check(self.checkpoint_every >= 1, "checkpoint_every", "must be >= 1")
         _check(self.stop_success is None or 0 < self.stop_success <= 1, "stop_success", "must be in (0, 1]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CoverageConfig:
+    """Stage 2's mix of episodes, so that the representation sees what the final policies will see: besides
+    the initial policy's own flights, some with action noise (attitude variety), some with a random initial
+    yaw offset (obstacles entering from the side) and some along a side wall (the garage walls are its large
+    surfaces). Episode ``k``'s kind is fixed by :func:`cmrl_ti.represent.dataset.episode_kinds`. All
+    fractions 0: the paper's stage 2 (the initial policy alone)."""
+
+    noisy_fraction: float = 0.3
+    """Episodes flown with Gaussian action noise."""
+    action_noise_std: float = 0.3
+    """Standard deviation of that noise, in normalised action units (actions stay clipped to [-1, 1])."""
+    yaw_fraction: float = 0.2
+    """Episodes that start with a yaw offset from the goal direction."""
+    yaw_offset_max_deg: float = 60.0
+    """The offset is uniform in +-this."""
+    wall_fraction: float = 0.2
+    """Episodes whose start and goal lie next to the same side wall."""
+    wall_band_m: tuple[float, float] = (7.5, 9.3)
+    """|x| range of those starts and goals (walls at x = +-10 m)."""
+
+    def __post_init__(self) -> None:
+        fr = (self.noisy_fraction, self.yaw_fraction, self.wall_fraction)
+        _check(all(0 <= f <= 1 for f in fr) and sum(fr) <= 1 + 1e-9, "noisy_fraction",
+               f"fractions must be in [0, 1] and sum to at most 1, got {fr}")
+        _check(self.action_noise_std >= 0, "action_noise_std", "must be >= 0")
+        _check(0 <= self.yaw_offset_max_deg <= 180, "yaw_offset_max_deg", "must be in [0, 180]")
+        lo, hi = self.wall_band_m
+        _check(0 <= lo <= hi, "wall_band_m", f"need 0 <= low <= high, got {self.wall_band_m}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -125,11 +160,18 @@ class TrainConfig:
     """Stage 2: episodes recorded with the initial policy (about 10-30 k frames)."""
     collect_envs: int = 64
     """Stage 2: environments flown in parallel while recording."""
-    final: PolicyStageConfig = field(default_factory=lambda: PolicyStageConfig(max_iterations=200))
-    """Stage 4, trained frozen encoder, PPO from scratch."""
+    coverage: CoverageConfig = field(default_factory=CoverageConfig)
+    """Stage 2: the mix of episode kinds (noise, yaw offsets, wall flights)."""
+    final: PolicyStageConfig = field(default_factory=lambda: PolicyStageConfig(max_iterations=200, select="best"))
+    """Stage 4, trained frozen encoder, PPO from scratch; the exported actor is the best evaluated one."""
     eval_seed: int = 10_000
     """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
+    eval_protocol: str = "validation"
+    """Protocol of the periodic evaluations (early stop, checkpoint selection): ``validation`` (nominal
+    diameters at radii 2.0-3.5 m) or ``training`` (the paper's: nominal at the training radius only)."""
 
     def __post_init__(self) -> None:
+        _check(self.eval_protocol in ("validation", "training"), "eval_protocol",
+               f"must be validation or training, got {self.eval_protocol!r}")
         _check(self.collect_episodes >= 2, "collect_episodes", "must be >= 2 (one is held out)")
         _check(self.collect_envs >= 1, "collect_envs", "must be >= 1")
