@@ -440,3 +440,31 @@ def test_checkpoints_carry_a_content_hash_that_loading_checks(tmp_path):
     _torch.save(ckpt, path)
     with pytest.raises(ValueError, match="content hash"):
         load_vae(path)
+
+
+def test_killed_fit_resumes_at_its_next_epoch_and_matches_an_uninterrupted_one(tmp_path, monkeypatch):
+    from cmrl_ti.represent import training
+
+    raw, ca, episode, step = tiny_dataset()
+    cfg = VAEConfig(latent_dim=8, batch_size=16, max_epochs=3, patience=5, val_fraction=0.25)
+    whole = train_vae(raw, ca, episode, 10.0, cfg, tmp_path / "whole", progress=False, log_images_every=0)
+    real_eval, calls = training._vae_eval, []
+
+    def dies_in_epoch_two(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_eval(*a, **k)
+
+    monkeypatch.setattr(training, "_vae_eval", dies_in_epoch_two)
+    with pytest.raises(KeyboardInterrupt):
+        train_vae(raw, ca, episode, 10.0, cfg, tmp_path / "killed", progress=False, log_images_every=0)
+    assert (tmp_path / "killed" / training.RESUME_FILE).is_file()
+    monkeypatch.setattr(training, "_vae_eval", real_eval)
+    resumed = train_vae(raw, ca, episode, 10.0, cfg, tmp_path / "killed", progress=False, log_images_every=0)
+    assert resumed["epochs"] == whole["epochs"] == 3 and resumed["best_val_loss"] == whole["best_val_loss"]
+    assert not (tmp_path / "killed" / training.RESUME_FILE).exists()
+    # Another fit in the same folder does not pick up a stale resume file.
+    other = train_vae(raw, ca, episode, 10.0, dataclasses.replace(cfg, max_epochs=1), tmp_path / "killed",
+                      progress=False, log_images_every=0)
+    assert other["epochs"] == 1

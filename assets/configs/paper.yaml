@@ -6,7 +6,6 @@ scene:
 train:
   eval_protocol: training       # periodic evaluation in nominal layouts at 3.5 m only (defaults: 2.0-3.5 m)
   final:
-    max_iterations: 200
     select: last                # export the last actor (defaults: the best validation checkpoint)
   coverage:                     # stage 2 records the initial policy alone (defaults: noise, yaw, wall flights)
     noisy_fraction: 0.0

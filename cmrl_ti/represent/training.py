@@ -208,6 +208,68 @@ def _idx(episode: np.ndarray, ids: np.ndarray) -> torch.Tensor:
 
 
 # ----------------------------------------------------------------------------------------------------------------------
+# Resuming a fit after a kill
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+RESUME_FILE = "resume.pt"
+"""Per-epoch state of a fit in progress (model, optimiser, scheduler, random states, loop counters); removed
+when the fit ends."""
+
+
+class _Resume:
+    """``out_dir/resume.pt``: written after every epoch, so a killed fit continues at its next epoch with the
+    same random streams (a resumed CPU fit equals an uninterrupted one). ``key`` identifies the fit (settings
+    and data); a file of another fit is ignored."""
+
+    def __init__(self, out_dir: Path, key: str, device: torch.device) -> None:
+        self.path, self.key, self.device = out_dir / RESUME_FILE, key, device
+
+    def load(self, model: torch.nn.Module, opt, sched, gen: torch.Generator) -> dict[str, Any] | None:
+        if not self.path.is_file():
+            return None
+        st = torch.load(self.path, map_location="cpu", weights_only=False)
+        if st.get("key") != self.key:
+            return None
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["opt"])
+        sched.load_state_dict(st["sched"])
+        gen.set_state(st["gen"])
+        torch.set_rng_state(st["torch"])
+        if "cuda" in st:
+            torch.cuda.set_rng_state(st["cuda"], self.device)
+        return st["loop"]
+
+    def save(self, model: torch.nn.Module, opt, sched, gen: torch.Generator, loop: dict[str, Any]) -> None:
+        st = {"key": self.key, "model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+              "gen": gen.get_state(), "torch": torch.get_rng_state(), "loop": loop}
+        if self.device.type == "cuda":
+            st["cuda"] = torch.cuda.get_rng_state(self.device)
+        atomic_save(st, self.path)
+
+    def clear(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def _ended(stale: int, elapsed_s: float, cfg: Any) -> str | None:
+    """Why a fit with these counters is over (``patience`` or ``time_budget``), or None."""
+    if stale >= cfg.patience:
+        return "patience"
+    return "time_budget" if elapsed_s > cfg.time_budget_s else None
+
+
+def _fit_key(kind: str, cfg: Any, seed: int, *arrays: np.ndarray) -> str:
+    import hashlib
+    import json
+
+    digest = hashlib.sha256(json.dumps([kind, to_dict(cfg), seed], sort_keys=True, default=str).encode())
+    for a in arrays:
+        digest.update(str(a.shape).encode())
+        digest.update(np.ascontiguousarray(a[:: max(1, len(a) // 64)]).tobytes())
+    return digest.hexdigest()
+
+
+# ----------------------------------------------------------------------------------------------------------------------
 # VAE
 # ----------------------------------------------------------------------------------------------------------------------
 
@@ -285,8 +347,12 @@ def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_
         # Halve the rate well before early stopping gives up (release: halve on plateau).
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, cfg.patience // 3))
         task = bar.add_task("VAE", total=cfg.max_epochs, info="")
-        stale, epoch = 0, 0
-        for epoch in range(cfg.max_epochs):
+        resume = _Resume(out_dir, _fit_key("vae", cfg, seed, raw_m, target_m, episode), device)
+        loop = resume.load(vae, opt, sched, gen) or {"epoch": -1, "best": best, "stale": 0, "elapsed_s": 0.0}
+        best, stale, epoch, elapsed0 = loop["best"], loop["stale"], loop["epoch"], loop["elapsed_s"]
+        bar.update(task, completed=epoch + 1)
+        stopped_by = _ended(stale, elapsed0, cfg) or stopped_by  # killed between its last epoch and the end
+        for epoch in range(epoch + 1, cfg.max_epochs if stopped_by == "max_epochs" else 0):
             vae.train()
             perm = train_idx[torch.randperm(len(train_idx), generator=gen)]
             sums = np.zeros(3)
@@ -319,15 +385,15 @@ def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_
             else:
                 stale += 1
             bar.update(task, advance=1, info=f"train {train['loss']:.1f}  val {val['loss']:.1f}  lr {lr:.1e}")
-            if stale >= cfg.patience:
-                stopped_by = "patience"
+            elapsed = elapsed0 + time.perf_counter() - t0
+            resume.save(vae, opt, sched, gen, {"epoch": epoch, "best": best, "stale": stale, "elapsed_s": elapsed})
+            if (ended := _ended(stale, elapsed, cfg)) is not None:
+                stopped_by = ended
                 break
-            if time.perf_counter() - t0 > cfg.time_budget_s:
-                stopped_by = "time_budget"
-                break
+        resume.clear()
     return {"best_val_loss": best["loss"], "best_epoch": best["epoch"], "val_recon": best["recon"],
             "val_kl": best["kl"], "val_recon_mse_m2": best["recon"] / (h * w) * max_range_m ** 2,
-            "epochs": epoch + 1, "wall_s": time.perf_counter() - t0, "stopped_by": stopped_by,
+            "epochs": epoch + 1, "wall_s": elapsed0 + time.perf_counter() - t0, "stopped_by": stopped_by,
             "train_frames": len(train_idx),
             "val_frames": len(val_idx), "train_episodes": len(train_ep), "val_episodes": len(val_ep),
             "path": str(path)}
@@ -443,8 +509,12 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
         opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, cfg.patience // 3))
         task = bar.add_task("LSTM", total=cfg.max_epochs, info="")
-        stale, epoch = 0, 0
-        for epoch in range(cfg.max_epochs):
+        resume = _Resume(out_dir, _fit_key("memory", cfg, seed, raw_m, target_m, episode, step), device)
+        loop = resume.load(model, opt, sched, gen) or {"epoch": -1, "best": best, "stale": 0, "elapsed_s": 0.0}
+        best, stale, epoch, elapsed0 = loop["best"], loop["stale"], loop["epoch"], loop["elapsed_s"]
+        bar.update(task, completed=epoch + 1)
+        stopped_by = _ended(stale, elapsed0, cfg) or stopped_by  # killed between its last epoch and the end
+        for epoch in range(epoch + 1, cfg.max_epochs if stopped_by == "max_epochs" else 0):
             model.train()
             if cfg.carry_state:  # truncated BPTT through whole episodes, batch_size episodes at a time
                 perm = train_rows[torch.randperm(len(train_rows), generator=gen)]
@@ -488,13 +558,14 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
             else:
                 stale += 1
             bar.update(task, advance=1, info=f"train {train['loss']:.1f}  val {val['loss']:.1f}")
-            if stale >= cfg.patience:
-                stopped_by = "patience"
+            elapsed = elapsed0 + time.perf_counter() - t0
+            resume.save(model, opt, sched, gen, {"epoch": epoch, "best": best, "stale": stale, "elapsed_s": elapsed})
+            if (ended := _ended(stale, elapsed, cfg)) is not None:
+                stopped_by = ended
                 break
-            if time.perf_counter() - t0 > cfg.time_budget_s:
-                stopped_by = "time_budget"
-                break
+        resume.clear()
     return {"best_val_loss": best["loss"], "best_epoch": best["epoch"], "val_past": best["past"],
-            "val_now": best["now"], "epochs": epoch + 1, "wall_s": time.perf_counter() - t0, "stopped_by": stopped_by,
+            "val_now": best["now"], "epochs": epoch + 1, "wall_s": elapsed0 + time.perf_counter() - t0,
+            "stopped_by": stopped_by,
             "carry_state": cfg.carry_state, "train_episodes": len(train_rows), "val_episodes": len(val_rows),
             "train_windows": len(train_w), "path": str(path)}

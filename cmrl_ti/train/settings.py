@@ -162,8 +162,9 @@ class TrainConfig:
     """Stage 2: environments flown in parallel while recording."""
     coverage: CoverageConfig = field(default_factory=CoverageConfig)
     """Stage 2: the mix of episode kinds (noise, yaw offsets, wall flights)."""
-    final: PolicyStageConfig = field(default_factory=lambda: PolicyStageConfig(max_iterations=200, select="best"))
-    """Stage 4, trained frozen encoder, PPO from scratch; the exported actor is the best evaluated one."""
+    final: PolicyStageConfig = field(default_factory=lambda: PolicyStageConfig(max_iterations=250, select="best"))
+    """Stage 4, trained frozen encoder, PPO from scratch (250 iterations, 3.1 M steps); the exported actor is
+    the best evaluated one."""
     eval_seed: int = 10_000
     """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
     eval_protocol: str = "validation"
