@@ -139,8 +139,9 @@ class SceneConfig:
     radius_m: float | None = None
     """Poisson-disk radius (minimum centre spacing); ``None`` takes the preset's default."""
     radius_range_m: tuple[float, float] | None = (2.0, 4.0)
-    """Training pools only: each pool scene draws its Poisson radius uniformly from ``[low, high]`` metres
-    (a density range) instead of using ``radius_m``. ``None``: every pool scene at ``resolved_radius_m`` (the
+    """Density range of the ``nominal`` (training) preset's pools: each pool scene draws its Poisson radius
+    uniformly from ``[low, high]`` metres. It applies only to ``preset: nominal`` with ``radius_m`` unset; other
+    presets, an explicit ``radius_m`` or ``None`` put every pool scene at ``resolved_radius_m`` (``None``: the
     paper's single 3.5 m, ``assets/configs/paper.yaml``). Departure from the paper: the test presets' free
     gaps go down to about 2 m, the single radius leaves about 3.5 m; measured in ``docs/experiments.md``."""
     pool_size: int = 128

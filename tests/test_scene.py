@@ -259,6 +259,8 @@ def test_density_range_pool_honours_its_range():
         c = s.cylinders_m[:, :2]
         d = np.hypot(*(c[:, None] - c[None]).transpose(2, 0, 1))[np.triu_indices(len(c), 1)]
         assert d.min() >= s.radius_m - 1e-6
-    assert np.all(pool_radii_m(Config(), 5, seed=1) == 3.5)  # no range: the preset's radius
+    for scene in (SceneConfig(radius_range_m=None), SceneConfig(radius_m=3.5), SceneConfig(preset="large")):
+        radius = 4.0 if scene.preset == "large" else 3.5  # no range, or not the nominal preset: one radius
+        assert np.all(pool_radii_m(dataclasses.replace(Config(), scene=scene), 5, seed=1) == radius)
     with pytest.raises(ConfigError, match="radius_range_m"):
         SceneConfig(radius_range_m=(4.0, 2.0))

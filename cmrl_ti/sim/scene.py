@@ -423,13 +423,15 @@ def generate_scene(preset: str, radius_m: float, seed: int, *, arena: ArenaConfi
 
 
 def pool_radii_m(cfg: Config, count: int, seed: int) -> np.ndarray:
-    """Poisson radius of each pool scene: ``cfg.scene.resolved_radius_m``, or draws from ``radius_range_m``.
+    """Poisson radius of each pool scene: draws from ``radius_range_m`` for the nominal preset without an
+    explicit ``radius_m``, else ``cfg.scene.resolved_radius_m`` for all.
 
     Scene ``i``'s radius comes from its own generator (``derive_seed(seed, "pool-radius", i)``), so a pool's
     prefix does not depend on ``count``. Shape: (count,), metres.
     """
-    rng_range = cfg.scene.radius_range_m
-    if rng_range is None:
+    sc = cfg.scene
+    rng_range = sc.radius_range_m
+    if rng_range is None or sc.radius_m is not None or sc.preset != "nominal":
         return np.full(int(count), cfg.scene.resolved_radius_m)
     lo, hi = rng_range
     return np.array([np.random.default_rng(derive_seed(seed, "pool-radius", i)).uniform(lo, hi)
