@@ -1,6 +1,9 @@
 scene:
   preset: nominal
   radius_m: null
+  radius_range_m:
+  - 2.0
+  - 4.0
   pool_size: 128
   max_attempts: 50
   randomize_endpoints: true
@@ -96,16 +99,19 @@ represent:
     lambda_kl: 1.0
     learning_rate: 0.001
     batch_size: 64
-    max_epochs: 8
+    max_epochs: 40
+    time_budget_s: 720.0
     patience: 3
     val_fraction: 0.1
   memory:
     hidden_dim: 256
     horizon_steps: 10
     sequence_length: 32
+    carry_state: true
     learning_rate: 0.001
     batch_size: 32
-    max_epochs: 6
+    max_epochs: 40
+    time_budget_s: 720.0
     patience: 3
 train:
   ppo:
@@ -135,19 +141,31 @@ train:
     stop_success: 0.8
     eval_every: 25
     checkpoint_every: 10
+    select: last
   collect_episodes: 200
   collect_envs: 64
+  coverage:
+    noisy_fraction: 0.3
+    action_noise_std: 0.3
+    yaw_fraction: 0.2
+    yaw_offset_max_deg: 60.0
+    wall_fraction: 0.2
+    wall_band_m:
+    - 7.5
+    - 9.3
   final:
-    max_iterations: 200
+    max_iterations: 250
     stop_success: null
     eval_every: 25
     checkpoint_every: 10
+    select: best
   eval_seed: 10000
+  eval_protocol: validation
 deploy:
   max_speed_mps: 4.0
   max_jerk_mps3: 40.0
-  max_yaw_accel_radps2: 2.0
-  max_yaw_jerk_radps3: 10.0
+  max_yaw_accel_radps2: 12.0
+  max_yaw_jerk_radps3: 500.0
   setpoint_hz: 100.0
   command_timeout_s: 0.3
   stale_depth_s: 0.3
