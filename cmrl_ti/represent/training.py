@@ -18,6 +18,8 @@ TensorBoard logs go to ``out_dir/tb`` (``vae/*`` and ``memory/*`` scalars, ``vae
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -36,7 +38,8 @@ from .checkpoint import with_hash
 from .memory import MEMORY_FORMAT, Memory, load_memory, memory_loss
 from .vae import VAE, VAE_FORMAT, atomic_save, load_vae, normalize_depth, vae_loss
 
-__all__ = ["cut_episode_chunks", "cut_windows", "EpisodeChunks", "load_memory", "load_vae", "split_by_episode", "train_memory", "train_vae", "Windows"]
+__all__ = ["cut_episode_chunks", "cut_windows", "EpisodeChunks", "load_memory", "load_vae", "split_by_episode",
+           "train_memory", "train_vae", "Windows"]
 GRID_IMAGES = 8
 """Validation frames shown in the TensorBoard image grid."""
 EVAL_BATCH = 256
@@ -259,9 +262,7 @@ def _ended(stale: int, elapsed_s: float, cfg: Any) -> str | None:
 
 
 def _fit_key(kind: str, cfg: Any, seed: int, *arrays: np.ndarray) -> str:
-    import hashlib
-    import json
-
+    """Identity of a fit: its kind, settings, seed and a sample of its data (shapes + every 64th row)."""
     digest = hashlib.sha256(json.dumps([kind, to_dict(cfg), seed], sort_keys=True, default=str).encode())
     for a in arrays:
         digest.update(str(a.shape).encode())
@@ -489,12 +490,15 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
     chunks = cut_episode_chunks(episode, step, cfg.sequence_length, cfg.horizon_steps)
     ch = {"now": torch.from_numpy(chunks.now_idx), "past": torch.from_numpy(chunks.past_idx),
           "pv": torch.from_numpy(chunks.past_valid), "nv": torch.from_numpy(chunks.now_valid)}
-    windows = cut_windows(episode, step, cfg.sequence_length, cfg.horizon_steps)
-    win = {"now": torch.from_numpy(windows.now_idx), "past": torch.from_numpy(windows.past_idx),
-           "pv": torch.from_numpy(windows.past_valid), "nv": torch.from_numpy(windows.now_valid)}
     train_ep, val_ep = split_by_episode(episode, val_fraction, seed)
     train_rows, val_rows = _idx(chunks.episode, train_ep), _idx(chunks.episode, val_ep)
-    train_w = _idx(windows.episode, train_ep)
+    win: dict[str, torch.Tensor] = {}
+    train_w = torch.zeros(0, dtype=torch.long)
+    if not cfg.carry_state:  # windows only for the release's way of training; held out is always whole episodes
+        windows = cut_windows(episode, step, cfg.sequence_length, cfg.horizon_steps)
+        win = {"now": torch.from_numpy(windows.now_idx), "past": torch.from_numpy(windows.past_idx),
+               "pv": torch.from_numpy(windows.past_valid), "nv": torch.from_numpy(windows.now_valid)}
+        train_w = _idx(windows.episode, train_ep)
     path = out_dir / "memory.pt"
     meta = {"latent_dim": vae.latent_dim, "hidden_dim": cfg.hidden_dim, "horizon_steps": cfg.horizon_steps,
             "sequence_length": cfg.sequence_length, "carry_state": cfg.carry_state, "height_px": h, "width_px": w,
