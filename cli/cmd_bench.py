@@ -7,7 +7,7 @@ import platform
 import time
 
 from . import cmd_bench_ca
-from .common import build_config, config_options, print_json
+from .common import build_config, config_options, output_dir, print_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--frames", type=int, default=500, help="frames for the inference timing")
     d.add_argument("--loopback-frames", type=int, default=200, help="frames over loopback (10 Hz; 0 skips)")
     d.add_argument("--runtime", choices=("torch", "onnx"), default="onnx", help="policy node's engine")
+    d.add_argument("--load", choices=("none", "eval", "busy"), default="none",
+                   help="also measure the loopback under a stated competing load: a cmrl eval on every core, or "
+                        "one busy loop per core (default none: idle figures only)")
     d.add_argument("--hil-scenes", type=int, default=0,
                    help="also fly this many nominal layouts in simulation and in HIL and compare (real time)")
     d.add_argument("--out", default="out/bench-deploy", help="folder for the HIL comparison's scenes and logs")
@@ -166,8 +169,12 @@ def run_deploy(args: argparse.Namespace) -> int:
     from cmrl_ti.deploy.bench import bench_hil, bench_inference, bench_loopback
     from cmrl_ti.policy import read_manifest
 
+    import tempfile
+
     read_manifest(args.policy)
     cfg = build_config(args)
+    if args.hil_scenes > 0:
+        output_dir(args.out)
     runtime.init("cpu", cpu_threads=1)
     out = {"policy": args.policy, "inference": bench_inference(args.policy, cfg, frames=args.frames)}
     if args.loopback_frames > 0:
@@ -175,6 +182,12 @@ def run_deploy(args: argparse.Namespace) -> int:
         out["loopback"] = bench_loopback(args.policy, cfg, frames=args.loopback_frames, runtime=args.runtime,
                                          config_args=passthrough)
         out["transport_floor"] = bench_loopback(args.policy, cfg, frames=args.loopback_frames, echo=True)
+        if args.load != "none":
+            from cmrl_ti.deploy.bench import CompetingLoad
+
+            with tempfile.TemporaryDirectory() as tmp, CompetingLoad(args.load, args.policy, tmp) as load:
+                out["loopback_under_load"] = {"load": load.description, **bench_loopback(
+                    args.policy, cfg, frames=args.loopback_frames, runtime=args.runtime, config_args=passthrough)}
     if args.hil_scenes > 0:
         out["hil"] = bench_hil(args.policy, cfg, args.out, scenes=args.hil_scenes,
                                config_args=[a for o in args.overrides for a in ("--set", o)])

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import CommandError, build_config, config_options
+from .common import CommandError, build_config, config_options, input_file, output_file
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,12 +24,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _load(path: Path, camera) -> np.ndarray:
-    if not path.is_file():
-        raise CommandError(f"--in {path}: no such file")
+    input_file(path, "--in")
+    with open(path, "rb") as f:
+        magic = f.read(6)
+    if magic != b"\x93NUMPY":
+        raise CommandError(f"--in {path}: not a numpy .npy file (save depth with numpy.save or cmrl render)")
     try:
         depth = np.load(path, allow_pickle=False)
     except ValueError as exc:
-        raise CommandError(f"--in {path}: not a numpy .npy array ({exc})") from None
+        raise CommandError(f"--in {path}: cannot read this .npy file ({exc})") from None
     if depth.ndim not in (2, 3) or depth.size == 0:
         raise CommandError(f"--in {path}: expected one (H, W) image or an (N, H, W) stack, got shape {depth.shape}")
     if not np.issubdtype(depth.dtype, np.floating):
@@ -50,18 +53,19 @@ def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     cam = cfg.camera
     depth = _load(Path(args.input), cam)
+    out = Path(args.out) if args.out.endswith(".npy") else Path(args.out + ".npy")  # what np.save writes
+    output_file(out)
+    if args.png:
+        output_file(args.png, "--png")
     rt = runtime.init(args.device, cpu_threads=args.threads)
     from cmrl_ti.represent.collision_aware import CollisionAwareProcessor
 
     processor = CollisionAwareProcessor(cam, cfg.represent.ca, rt.torch_device)
     ca = processor(torch.from_numpy(depth).to(rt.torch_device)).cpu().numpy()
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     np.save(out, ca)
     if args.png:
         from cmrl_ti.viz import save_depth_pairs_png
 
-        Path(args.png).parent.mkdir(parents=True, exist_ok=True)
         d_uav = cfg.represent.ca.d_uav_m
         save_depth_pairs_png(depth, ca, args.png, cam.max_range_m, columns=("raw", f"CA, d_uav {d_uav:g} m"))
     count = 1 if depth.ndim == 2 else depth.shape[0]

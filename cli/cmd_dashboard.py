@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import CommandError, build_config, config_options
+from .common import CommandError, build_config, config_options, port_number
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", action="append", default=None,
                    help="policy to fly first (repeatable; the control lists these, policies/*, the baseline)")
     p.add_argument("--host", default="127.0.0.1", help="interface to serve on (default 127.0.0.1, this machine only)")
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080); a busy port is an error")
+    p.add_argument("--port", type=port_number, default=8080, help="port (default 8080); a busy port is an error")
     p.add_argument("--preset", default="mixed", help="scene preset (default mixed)")
     p.add_argument("--radius", type=float, default=None, help="density radius, m (default: the preset's)")
     p.add_argument("--seed", type=int, default=0, help="scene seed")
@@ -34,7 +34,14 @@ def run(args: argparse.Namespace) -> int:
     from cmrl_ti import runtime
 
     cfg = build_config(args)
+    from cmrl_ti.dashboard.app import check_port
+
+    check_port(args.host, args.port)  # an unknown host or a busy port, before anything loads
     if args.attach:
+        from cmrl_ti.deploy.transport import key, loopback_config
+
+        key(args.attach, "odom")
+        loopback_config(connect=args.connect, config_file=args.zenoh_config)
         from cmrl_ti.dashboard.attach import AttachView
 
         view = AttachView(cfg, args.attach, host=args.host, port=args.port, connect=args.connect,

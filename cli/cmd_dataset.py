@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import build_config, config_options
+from .common import build_config, config_options, new_dataset_dir, output_file
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--frames-per-shard", type=int, default=2000, help="frames per shard file (default 2000)")
     c.add_argument("--out", required=True, help="dataset folder, e.g. data/NAME (must not hold a dataset)")
     c.set_defaults(func=run_collect)
-    i = dsub.add_parser("inspect", help="print counts and draw raw / CA pairs")
+    i = dsub.add_parser("inspect", parents=[config_options()], help="print counts and draw raw / CA pairs")
     i.add_argument("data", help="dataset folder")
     i.add_argument("--png", default=None, help="PNG grid of raw / CA pairs (default: DATA/inspect.png)")
     i.set_defaults(func=run_inspect)
@@ -46,6 +46,7 @@ def run_collect(args: argparse.Namespace) -> int:
     cfg = build_config(args, **{"scene.preset": args.preset, "num_envs": args.envs, "seed": args.seed,
                                 "scene.pool_size": args.pool})
     policy = load_policy(args.policy, cfg)  # validate before any work
+    new_dataset_dir(args.out)
     rt = runtime.init(args.device, cpu_threads=args.threads)
     from cmrl_ti.represent.collision_aware import CollisionAwareProcessor
     from cmrl_ti.sim.world import World
@@ -73,6 +74,8 @@ def run_inspect(args: argparse.Namespace) -> int:
     from cmrl_ti.viz import save_depth_pairs_png
 
     ds = load_dataset(args.data)
+    png = Path(args.png) if args.png else Path(args.data) / "inspect.png"
+    output_file(png, "--png")
     lengths = np.bincount(ds.episode)
     lengths = lengths[lengths > 0]
     m = ds.manifest
@@ -84,7 +87,6 @@ def run_inspect(args: argparse.Namespace) -> int:
           f"CA depth mean {ds.ca_m[valid].mean():.2f} m")
     rng = np.random.default_rng(0)
     idx = np.sort(rng.choice(ds.frames, size=min(8, ds.frames), replace=False))
-    png = Path(args.png) if args.png else Path(args.data) / "inspect.png"
     save_depth_pairs_png(ds.raw_m[idx], ds.ca_m[idx], png, m["camera"]["max_range_m"],
                          titles=[f"ep {ds.episode[i]} step {ds.step[i]}" for i in idx])
     print(f"raw / CA pairs -> {png}")

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from .common import CommandError, build_config, config_options
+from .common import CommandError, build_config, config_options, new_dataset_dir, output_dir
 
 
 def _net_options() -> argparse.ArgumentParser:
@@ -19,6 +19,11 @@ def _net_options() -> argparse.ArgumentParser:
                    help="zenoh endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
     g.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="zenoh JSON5 configuration (TLS, access control); replaces the defaults above")
+    s = p.add_argument_group("scheduling (default: normal priority)")
+    s.add_argument("--nice", type=int, default=None, metavar="N",
+                   help="nice value for this node (-20..19; below 0 needs root or CAP_SYS_NICE)")
+    s.add_argument("--realtime", type=int, default=None, metavar="PRIO",
+                   help="SCHED_FIFO priority 1-99 for this node (Linux; needs root, CAP_SYS_NICE or rtprio)")
     return p
 
 
@@ -57,6 +62,21 @@ def _net(args: argparse.Namespace) -> dict:
     return {"listen": args.listen, "connect": args.connect, "config_file": args.zenoh_config}
 
 
+def check_network(args: argparse.Namespace) -> None:
+    """Validate ``--listen``, ``--connect`` and ``--zenoh-config`` before anything starts."""
+    from cmrl_ti.deploy.transport import key, loopback_config
+
+    key(args.vehicle, "cmd")
+    loopback_config(**_net(args))
+
+
+def _priority(args: argparse.Namespace) -> None:
+    from cmrl_ti.deploy.sched import apply_priority
+
+    if args.nice is not None or args.realtime is not None:
+        _log(f"{args.deploy_command}: {apply_priority(args.nice, args.realtime)}")
+
+
 def _log(line: str) -> None:
     print(line, flush=True)
 
@@ -68,6 +88,8 @@ def run_policy(args: argparse.Namespace) -> int:
 
     cfg = build_config(args)
     read_manifest(args.policy)  # fail fast on a bad folder
+    check_network(args)
+    _priority(args)
     runtime.init("cpu", cpu_threads=args.threads or 1)
     node(args.policy, cfg, vehicle=args.vehicle, runtime=args.runtime, log=_log, **_net(args))
     return 0
@@ -76,7 +98,10 @@ def run_policy(args: argparse.Namespace) -> int:
 def run_shaper(args: argparse.Namespace) -> int:
     from cmrl_ti.deploy.nodes import run_shaper as node
 
-    node(build_config(args), vehicle=args.vehicle, log=_log, **_net(args))
+    cfg = build_config(args)
+    check_network(args)
+    _priority(args)
+    node(cfg, vehicle=args.vehicle, log=_log, **_net(args))
     return 0
 
 
@@ -99,6 +124,10 @@ def run_hil(args: argparse.Namespace) -> int:
         raise CommandError("--flights must be >= 1")
     cfg = build_config(args)
     scenes = [Scene.load(s) for s in args.scene]
+    check_network(args)
+    if args.out is not None:
+        output_dir(args.out)
+    _priority(args)
     runtime.init("cpu", cpu_threads=args.threads or 1)
     reports = node(cfg, scenes, _flights(scenes, cfg, args.flights, args.seed), vehicle=args.vehicle,
                    out_dir=args.out, log=_log, **_net(args))
@@ -112,6 +141,10 @@ def run_record(args: argparse.Namespace) -> int:
     from cmrl_ti.deploy.nodes import run_record as node
 
     cfg = build_config(args)
+    check_network(args)
+    if args.duration is not None and not args.duration > 0:
+        raise CommandError(f"--duration must be positive, got {args.duration}")
+    new_dataset_dir(args.out)
     runtime.init("cpu", cpu_threads=args.threads or 1)
     manifest = node(cfg, args.out, vehicle=args.vehicle, duration_s=args.duration, log=_log, **_net(args))
     _log(f"record: {manifest['episodes']} episodes, {manifest['frames']} frames -> {args.out}")
@@ -129,6 +162,7 @@ def run_all(args: argparse.Namespace) -> int:
     for s in args.scene:
         Scene.load(s)
     build_config(args)  # validate overrides before starting anything
+    output_dir(args.out)
     passthrough = [a for o in args.overrides for a in ("--set", o)]
     if args.config:
         passthrough += ["--config", args.config]

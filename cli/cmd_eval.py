@@ -7,7 +7,7 @@ import json
 import time
 from pathlib import Path
 
-from .common import CommandError, build_config, config_options
+from .common import CommandError, build_config, config_options, output_dir, output_file
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -67,6 +67,15 @@ def run(args: argparse.Namespace) -> int:
     for spec in args.policy:  # fail before any work on a bad policy folder
         if "/" in spec and not spec.startswith("baseline/"):
             read_manifest(spec)
+    scene = Scene.load(args.scene) if args.scene else None
+    spec = None if scene else make_protocol(
+        "quick" if args.protocol == "single-obstacle" else args.protocol, parse_presets(args.envs), args.seed,
+        repetitions=args.repetitions, flights=args.flights)
+    from cmrl_ti.evaluate.plan_cache import cached_plan, default_cache_dir
+
+    cache = None if args.plan_cache == "off" or scene else output_dir(args.plan_cache or default_cache_dir(),
+                                                                       "--plan-cache")
+    output_dir(args.out)  # every input checked above: nothing is created for a bad one
     console = Console(stderr=True)
     rt = runtime.init(args.device, cpu_threads=args.threads)
     if args.protocol == "single-obstacle" and not args.scene:
@@ -75,15 +84,10 @@ def run(args: argparse.Namespace) -> int:
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                TimeRemainingColumn())
     with Progress(*columns, console=console) as bar:
-        if args.scene:
-            plan = plan_for_scene(Scene.load(args.scene), cfg, flights=args.flights or 1, seed=args.seed)
+        if scene is not None:
+            plan = plan_for_scene(scene, cfg, flights=args.flights or 1, seed=args.seed)
         else:
-            spec = make_protocol(args.protocol, parse_presets(args.envs), args.seed, repetitions=args.repetitions,
-                                 flights=args.flights)
-            from cmrl_ti.evaluate.plan_cache import cached_plan, default_cache_dir
-
             task = bar.add_task("layouts and shortest paths", total=None)
-            cache = None if args.plan_cache == "off" else Path(args.plan_cache or default_cache_dir())
             plan = cached_plan(spec, cfg, cache, lambda: build_plan(
                 spec, cfg, progress=lambda done, total: bar.update(task, completed=done, total=total)))
         tasks = {p: bar.add_task(f"flying {p}", total=plan.size) for p in args.policy}
@@ -137,6 +141,8 @@ def run_repr(args: argparse.Namespace) -> int:
     from cmrl_ti.represent.dataset import load_dataset
 
     cfg = build_config(args)
+    if args.out:
+        output_file(args.out)
     rt = runtime.init(args.device, cpu_threads=args.threads)
     from cmrl_ti.represent.collision_aware import collision_aware
 
@@ -150,6 +156,5 @@ def run_repr(args: argparse.Namespace) -> int:
         print(f"{r['vae']} (target {r['target']}): held-out MSE {mse}, thin-obstacle score "
               f"{r['thin_obstacle_score']:.3f} over {r['thin_pixels']} pixels")
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
     return 0

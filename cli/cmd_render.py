@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import CommandError, build_config, config_options
+from .common import CommandError, build_config, config_options, output_file
 
 
 def _pose(text: str) -> list[float]:
@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "starts with a minus sign).")
     p.add_argument("--scene", required=True, help="scene JSON (cmrl scene generate)")
     p.add_argument("--pose", required=True, type=_pose, help="x,y,z,roll,pitch,yaw (m, rad)")
-    p.add_argument("--out", required=True, help="output .npy")
+    p.add_argument("--out", required=True, help="output .npy file (.npy is appended when missing)")
     p.add_argument("--png", help="also write a colour-mapped PNG")
     p.set_defaults(func=run)
 
@@ -41,6 +41,10 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = build_config(args)
     scene = Scene.load(args.scene)
+    out = Path(args.out) if args.out.endswith(".npy") else Path(args.out + ".npy")  # what np.save writes
+    output_file(out)
+    if args.png:
+        output_file(args.png, "--png")
     rt = runtime.init(args.device, cpu_threads=args.threads)
     from cmrl_ti.sim.render import DepthRenderer
 
@@ -53,8 +57,6 @@ def run(args: argparse.Namespace) -> int:
     f32 = dict(dtype=torch.float32, device=rt.torch_device)
     depth = renderer.render(torch.tensor([[x, y, z]], **f32), torch.tensor([[roll, pitch, yaw]], **f32), batch,
                             torch.zeros(1, dtype=torch.int32, device=rt.torch_device))[0].cpu().numpy()
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     np.save(out, depth.astype(np.float32))
     if args.png:
         from cmrl_ti.viz import save_depth_png

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from .common import CommandError, build_config, config_options
+from .common import CommandError, build_config, config_options, output_file
 
 
 def register(subparsers: Any) -> None:
@@ -51,6 +51,9 @@ def run_generate(args: argparse.Namespace) -> int:
     if args.seed is not None and args.seed < 0:
         raise CommandError(f"--seed must be >= 0, got {args.seed}")
     cfg = build_config(args, **{"scene.preset": args.preset, "scene.radius_m": args.radius, "seed": args.seed})
+    output_file(args.out)
+    if args.png:
+        output_file(args.png, "--png")
     try:
         scene = generate_scene(cfg.scene.preset, cfg.scene.resolved_radius_m, cfg.seed, arena=cfg.arena,
                                body_radius_m=cfg.airframe.body_radius_m, max_attempts=cfg.scene.max_attempts)
@@ -65,10 +68,9 @@ def run_show(args: argparse.Namespace) -> int:
     """Handler of ``cmrl scene show``."""
     from cmrl_ti.sim.scene import Scene
 
-    try:
-        scene = Scene.load(args.scene)
-    except ValueError as exc:
-        raise CommandError(str(exc)) from None
+    if args.png:
+        output_file(args.png, "--png")
+    scene = Scene.load(args.scene)
     _report(scene, args.scene, args.png, None)
     return 0
 

@@ -8,7 +8,7 @@ import json
 import os
 from pathlib import Path
 
-from .common import CommandError, build_config, config_options
+from .common import CommandError, build_config, config_options, output_dir
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,6 +71,15 @@ def run_pipeline(args: argparse.Namespace) -> int:
     if args.variant is None or args.out is None:
         raise CommandError("cmrl train needs --variant and --out (or a stage: cmrl train vae|lstm ...)")
     cfg = build_config(args, seed=args.seed)
+    from cmrl_ti.train.pipeline import STAGES
+
+    if args.from_stage is not None and args.from_stage not in STAGES:
+        raise CommandError(f"--from-stage must be one of {', '.join(STAGES)}, got {args.from_stage!r}")
+    if args.encoder is not None and not Path(args.encoder).is_dir():
+        raise CommandError(f"--encoder {args.encoder}: no such folder")
+    for flag, path in (("--out", args.out), ("--export", args.export), ("--shared", args.shared)):
+        if path is not None:
+            output_dir(path, flag)
     ranks = distributed.setup(args.device)  # torchrun: join the job (and pin this rank's GPU) before CUDA starts
     threads = args.threads
     if threads is None and ranks.distributed:  # CPU ranks on one machine share its cores
@@ -101,6 +110,7 @@ def run_finetune(args: argparse.Namespace) -> int:
     from cmrl_ti.train.finetune import finetune
 
     cfg = build_config(args)
+    output_dir(args.out)
     rt = runtime.init(args.device, cpu_threads=args.threads)
     out = finetune(args.data, args.policy, args.out, cfg, lr_scale=args.lr_scale, epochs=args.epochs,
                    device=rt.torch_device)
@@ -127,6 +137,7 @@ def run_vae(args: argparse.Namespace) -> int:
     from cmrl_ti.represent.training import train_vae
 
     ds, cfg, max_range = _dataset_and_config(args)
+    output_dir(args.out)
     rt = runtime.init(args.device, cpu_threads=args.threads)
     target = ds.ca_m if args.target == "ca" else ds.raw_m
     metrics = train_vae(ds.raw_m, target, ds.episode, max_range, cfg.represent.vae, Path(args.out),
@@ -146,6 +157,7 @@ def run_lstm(args: argparse.Namespace) -> int:
     vae_path = Path(args.vae) / "vae.pt"
     if not vae_path.is_file():
         raise CommandError(f"{args.vae} has no vae.pt (train one with `cmrl train vae`)")
+    output_dir(args.out)
     rt = runtime.init(args.device, cpu_threads=args.threads)
     _, meta = load_vae(vae_path)
     target = ds.ca_m if meta.get("target") == "ca" else ds.raw_m

@@ -23,6 +23,14 @@ class ConfigError(ValueError):
     """A configuration key is unknown or its value is invalid; the message names the dotted key."""
 
 
+MAX_IMAGE_SIDE_PX = 2048
+"""Largest accepted depth image side (the paper's camera is 256 x 256)."""
+MAX_ENVS = 65536
+"""Largest accepted number of parallel environments."""
+MAX_BATCH_PIXELS = 1 << 28
+"""Largest accepted environments x image pixels (1 GiB of float32 depth per step)."""
+
+
 def _check(ok: bool, key: str, message: str) -> None:
     if not ok:
         raise ConfigError(f"{key}: {message}")
@@ -160,8 +168,8 @@ class SceneConfig:
             _check(len(self.radius_range_m) == 2, "radius_range_m", f"needs [low, high], got {self.radius_range_m}")
             lo, hi = self.radius_range_m
             _check(0 < lo <= hi, "radius_range_m", f"need 0 < low <= high, got {self.radius_range_m}")
-        _check(self.pool_size >= 1, "pool_size", "must be >= 1")
-        _check(self.max_attempts >= 1, "max_attempts", "must be >= 1")
+        _check(1 <= self.pool_size <= 100_000, "pool_size", f"must be in [1, 100000], got {self.pool_size}")
+        _check(1 <= self.max_attempts <= 10_000, "max_attempts", f"must be in [1, 10000], got {self.max_attempts}")
 
     @property
     def resolved_radius_m(self) -> float:
@@ -217,7 +225,10 @@ class CameraConfig:
     """Depth noise model (off by default)."""
 
     def __post_init__(self) -> None:
-        _check(self.width_px >= 2 and self.height_px >= 2, "width_px", "image must be at least 2 x 2")
+        _check(2 <= self.width_px <= MAX_IMAGE_SIDE_PX, "width_px",
+               f"must be in [2, {MAX_IMAGE_SIDE_PX}], got {self.width_px}")
+        _check(2 <= self.height_px <= MAX_IMAGE_SIDE_PX, "height_px",
+               f"must be in [2, {MAX_IMAGE_SIDE_PX}], got {self.height_px}")
         _check(0.0 < self.hfov_deg < 179.0, "hfov_deg", f"must be in (0, 179), got {self.hfov_deg}")
         _check(self.max_range_m > 0, "max_range_m", "must be positive")
         _check(self.sampling in SAMPLING_MODES, "sampling", f"must be one of {SAMPLING_MODES}, got {self.sampling!r}")
@@ -425,7 +436,7 @@ class VAEConfig:
         _check(self.latent_dim >= 1, "latent_dim", "must be >= 1")
         _check(self.lambda_kl >= 0, "lambda_kl", "must be >= 0")
         _check(self.learning_rate > 0, "learning_rate", "must be positive")
-        _check(self.batch_size >= 1, "batch_size", "must be >= 1")
+        _check(1 <= self.batch_size <= MAX_ENVS, "batch_size", f"must be in [1, {MAX_ENVS}], got {self.batch_size}")
         _check(self.max_epochs >= 1, "max_epochs", "must be >= 1")
         _check(self.time_budget_s > 0, "time_budget_s", "must be positive")
         _check(self.patience >= 1, "patience", "must be >= 1")
@@ -462,7 +473,7 @@ class MemoryConfig:
         _check(self.horizon_steps >= 1, "horizon_steps", "must be >= 1")
         _check(self.sequence_length > self.horizon_steps, "sequence_length", "must exceed horizon_steps")
         _check(self.learning_rate > 0, "learning_rate", "must be positive")
-        _check(self.batch_size >= 1, "batch_size", "must be >= 1")
+        _check(1 <= self.batch_size <= MAX_ENVS, "batch_size", f"must be in [1, {MAX_ENVS}], got {self.batch_size}")
         _check(self.max_epochs >= 1, "max_epochs", "must be >= 1")
         _check(self.time_budget_s > 0, "time_budget_s", "must be positive")
         _check(self.patience >= 1, "patience", "must be >= 1")
@@ -540,7 +551,12 @@ class Config:
     """Master seed: scene pool, episode randomisation and noise derive from it."""
 
     def __post_init__(self) -> None:
-        _check(self.num_envs >= 1, "num_envs", f"must be >= 1, got {self.num_envs}")
+        _check(1 <= self.num_envs <= MAX_ENVS, "num_envs", f"must be in [1, {MAX_ENVS}], got {self.num_envs}")
+        pixels = self.num_envs * self.camera.width_px * self.camera.height_px
+        _check(pixels <= MAX_BATCH_PIXELS, "num_envs",
+               f"{self.num_envs} environments x {self.camera.width_px} x {self.camera.height_px} px is "
+               f"{pixels:,} depth pixels a step, above the {MAX_BATCH_PIXELS:,} limit ({MAX_BATCH_PIXELS * 4 >> 30} GiB "
+               "of float32); use fewer environments or a smaller image")
         _check(self.seed >= 0, "seed", "must be >= 0")
 
     @property

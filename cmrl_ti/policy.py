@@ -125,6 +125,30 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
     return manifest
 
 
+def check_camera_record(folder: str | Path, manifest: dict[str, Any]) -> None:
+    """Refuse a manifest whose camera disagrees with what the folder's hashed files record: the training
+    configuration (``config.yaml``: profile, sampling, resolution, FOV, range) and the encoder the weights were
+    saved with (``encoder/encoder.json``: resolution and range). Editing the manifest's label alone fails here."""
+    import yaml
+
+    folder = Path(folder)
+    claimed = manifest["camera"]
+    records = []
+    if (folder / "config.yaml").is_file():
+        camera = (yaml.safe_load((folder / "config.yaml").read_text()) or {}).get("camera") or {}
+        records.append(("config.yaml", {k: camera.get(k) for k in ("profile", "sampling", *CAMERA_KEYS)}))
+    if (folder / "encoder" / "encoder.json").is_file():
+        enc = json.loads((folder / "encoder" / "encoder.json").read_text())
+        records.append(("encoder/encoder.json", {k: enc.get(k) for k in ("width_px", "height_px", "max_range_m")}))
+    for name, record in records:
+        bad = [k for k, v in record.items() if v is not None and (claimed.get(k) != v if isinstance(v, str)
+                                                                  else float(claimed.get(k, "nan")) != float(v))]
+        if bad:
+            raise PolicyError(f"policy {folder}: {MANIFEST} claims camera {', '.join(f'{k}={claimed.get(k)!r}' for k in bad)} "
+                              f"but {name}, which the weights were trained with, says "
+                              f"{', '.join(f'{k}={record[k]!r}' for k in bad)}; re-export the policy")
+
+
 def check_camera(manifest: dict[str, Any], camera: CameraConfig, where: str) -> None:
     """Refuse a policy trained for another camera, saying which profile it needs."""
     want = manifest["camera"]
@@ -149,6 +173,7 @@ def load_policy(spec: str, cfg: Config, device: torch.device | str = "cpu") -> P
         policy.name = spec
         return policy
     manifest = read_manifest(spec)
+    check_camera_record(spec, manifest)
     check_camera(manifest, cfg.camera, spec)
     kind = manifest["kind"]
     if kind not in KINDS:

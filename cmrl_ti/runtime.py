@@ -8,8 +8,11 @@ an error rather than a silent re-init that would invalidate every compiled kerne
 
 from __future__ import annotations
 
+import contextlib
 import os
 import random
+import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +38,26 @@ class Runtime:
 _RUNTIME: Runtime | None = None
 
 
+@contextlib.contextmanager
+def stdout_to_stderr() -> Iterator[None]:
+    """Send everything written to stdout, by Python or by native code, to stderr inside the block: Taichi prints
+    its banner on stdout, which must hold only a command's output (a benchmark's JSON)."""
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no file descriptor 1 (embedded interpreters)
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        with contextlib.redirect_stdout(sys.stderr):
+            yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def init(device: str = "cpu", *, cpu_threads: int | None = None, debug: bool = False) -> Runtime:
     """Initialise Taichi and torch for ``device`` (idempotent for the same device).
 
@@ -56,13 +79,16 @@ def init(device: str = "cpu", *, cpu_threads: int | None = None, debug: bool = F
     if device == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda requested but torch sees no CUDA device (CPU build or no GPU)")
 
-    import taichi as ti
-
     threads = cpu_threads or os.cpu_count() or 1
+    if threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {threads}")
     torch.set_num_threads(threads)
-    arch = ti.cuda if device == "cuda" else ti.cpu
-    ti.init(arch=arch, cpu_max_num_threads=threads, offline_cache=True, debug=debug, log_level=ti.WARN,
-            default_fp=ti.f32, default_ip=ti.i32)
+    with stdout_to_stderr():
+        import taichi as ti
+
+        arch = ti.cuda if device == "cuda" else ti.cpu
+        ti.init(arch=arch, cpu_max_num_threads=threads, offline_cache=True, debug=debug, log_level=ti.WARN,
+                default_fp=ti.f32, default_ip=ti.i32)
     _RUNTIME = Runtime(device=device, torch_device=torch.device(device), cpu_threads=threads)
     return _RUNTIME
 

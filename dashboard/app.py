@@ -36,12 +36,21 @@ SPEED_MAX_MPS = 4.0
 
 
 def check_port(host: str, port: int) -> None:
-    """Raise ``OSError`` naming the port when it is taken (viser would silently move to the next one)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    """Raise ``ValueError`` naming the host or port when the server could not listen there: a host that does
+    not resolve or is not this machine's, or a port that is taken (viser would silently move to the next)."""
+    import errno
+
+    try:
+        family, kind, proto, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    except socket.gaierror as exc:
+        raise ValueError(f"--host {host}: cannot resolve this name ({exc.strerror})") from None
+    with socket.socket(family, kind, proto) as s:
         try:
-            s.bind((host, port))
+            s.bind(addr)
         except OSError as exc:
-            raise OSError(f"port {port} on {host} is busy ({exc.strerror}); pass another --port") from None
+            if exc.errno == errno.EADDRINUSE:
+                raise ValueError(f"port {port} on {host} is busy; pass another --port") from None
+            raise ValueError(f"--host {host} --port {port}: cannot listen there ({exc.strerror})") from None
 
 
 def policy_choices(root: str | Path = "policies") -> list[str]:

@@ -110,7 +110,7 @@ def test_busy_port_is_an_error_naming_it(rt):
         s.bind(("127.0.0.1", 0))
         s.listen(1)
         port = s.getsockname()[1]
-        with pytest.raises(OSError, match=f"port {port}"):
+        with pytest.raises(ValueError, match=f"port {port}"):
             Dashboard(Config(), make_settings("nominal", 0, "baseline/reactive", 2), port=port)
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import pdist, squareform
 
-from cmrl_ti.config import SCENE_PRESETS, ArenaConfig, Config, ConfigError, SceneConfig
+from cmrl_ti.config import SCENE_PRESETS, ArenaConfig, Config, ConfigError, SceneConfig, scene_preset
 from cmrl_ti.sim.scene import (SCENE_FORMAT, Scene, _fit_radii, derive_seed, generate_pool, generate_scene,
                                shortest_path, shortest_path_length_m)
 
@@ -175,25 +175,55 @@ def test_user_written_scene_computes_missing_path(tmp_path):
     assert 28.0 < scene.shortest_path_m < 28.5
 
 
-@pytest.mark.parametrize("changes, message", [
+MALFORMED = [
     ({"format": "cmrl-scene/0"}, '"format": expected "cmrl-scene/1"'),
-    ({"cylinders": [[0, 10, 0.5], [1, 2, 3], [4, 5, 6], [1, 20, -0.1]]},
-     '"cylinders"[3]: radius must be positive, got -0.1'),
+    ({"cylinders": [[0, 10, 0.5], [1, 5, 0.3], [4, 5, 0.6], [1, 20, -0.1]]},
+     '"cylinders"[3]: radius must be in (0, 100] m, got -0.1'),
+    ({"cylinders": [[0, 10, 1e308]]}, '"cylinders"[0]: radius must be in (0, 100] m'),
+    ({"cylinders": [[50, 10, 0.5]]}, '"cylinders"[0]: centre (50, 10) lies outside the room'),
     ({"cylinders": [[0, 10, 0.5, 1]]}, '"cylinders"[0]: expected a row'),
     ({"cylinders": [[0, "x", 0.5]]}, '"cylinders"[0]: expected a number'),
+    ({"cylinders": [[0, 1.2, 0.5]]}, '"start_m": [0.0, 1.0, 3.0] lies inside cylinder 0'),
+    ({"cylinders": [[0, 10, 0.5], [0.3, 29, 0.2]]}, '"goal_m": [0.0, 29.0, 3.0] is 0.100 m from the surface of cylinder 1'),
     ({"room": {"min_m": [0, 0, 0], "max_m": [0, 10, 6]}}, '"room": min_m'),
-    ({"start_m": [0, 50, 3]}, '"start_m": [0.0, 50.0, 3.0] lies outside the room'),
+    ({"room": {"min_m": [-1e300, -2, 0], "max_m": [1e300, 38, 6]}}, '"room": extent'),
+    ({"room": {"min_m": [-10, -2, 0], "max_m": [10, 38, float("inf")]}}, '"room"["max_m"][2]: must be finite'),
+    ({"start_m": [0, 50, 3]}, '"start_m": [0.0, 50.0, 3.0] lies outside the flight region'),
+    ({"start_m": [-9.9, 1, 3]}, '"start_m": [-9.9, 1.0, 3.0] lies outside the flight region'),  # touches a wall
+    ({"start_m": [0, 1, 0.01]}, '"start_m": [0.0, 1.0, 0.01] lies outside the flight region'),  # below min altitude
+    ({"min_altitude_m": 10}, '"min_altitude_m": must lie in [0, 5.85)'),
+    ({"body_radius_m": 50}, '"body_radius_m": must be in (0, 5] m'),
+    ({"goal_m": [0, 1.2, 3]}, '"goal_m": is 0.200 m from start_m, not further than the arrival radius'),
     ({"goal_m": [0, 29]}, '"goal_m": expected a list of 3 numbers'),
     ({"radius_m": -1}, '"radius_m": must be >= 0'),
     ({"cylinder": []}, '"cylinder": unknown key'),
-])
-def test_malformed_scenes_are_rejected_naming_the_key(tmp_path, changes, message):
+]
+
+
+@pytest.mark.parametrize("stored_path", [None, 40.0], ids=["path-computed", "path-stored"])
+@pytest.mark.parametrize("changes, message", MALFORMED)
+def test_malformed_scenes_are_rejected_naming_the_key(tmp_path, changes, message, stored_path):
     path = tmp_path / "scene.json"
-    path.write_text(json.dumps(_user_scene(**changes)))
+    path.write_text(json.dumps({"shortest_path_m": stored_path, **_user_scene(**changes)}))
     with pytest.raises(ValueError) as info:
         Scene.load(path)
     assert str(info.value).startswith(f"{path}: ")
     assert message in str(info.value)
+
+
+def test_stored_shortest_path_shorter_than_the_line_is_rejected(tmp_path):
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(_user_scene(shortest_path_m=1.0)))
+    with pytest.raises(ValueError, match='"shortest_path_m": 1.0 is shorter than the straight line 28.000 m'):
+        Scene.load(path)
+    path.write_text(json.dumps(_user_scene(shortest_path_m=28.0)))
+    assert Scene.load(path).shortest_path_m == 28.0  # equal to the line: a free straight flight
+
+
+def test_every_generated_scene_passes_validation():
+    for preset in ("nominal", "ultra-small", "extra-large", "mixed"):
+        for seed in range(3):
+            generate_scene(preset, scene_preset(preset).default_radius_m, seed).validate()
 
 
 def test_missing_key_not_json_and_missing_file(tmp_path):

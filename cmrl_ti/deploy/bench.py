@@ -68,6 +68,56 @@ def bench_inference(policy_dir: str, cfg: Config, frames: int = 500, warmup: int
         torch.set_num_threads(before)
 
 
+LOADS = ("none", "eval", "busy")
+"""Competing loads of ``cmrl bench deploy --load``."""
+
+
+class CompetingLoad:
+    """A stated load running beside a measurement (context manager), as on a companion computer that is never
+    idle: ``eval`` keeps a ``cmrl eval`` (quick protocol, every core) running, restarted when it ends; ``busy``
+    runs one busy-loop process per core. ``description`` goes into the benchmark's JSON."""
+
+    def __init__(self, kind: str, policy_dir: str, work_dir) -> None:
+        import os
+
+        if kind not in LOADS:
+            raise ValueError(f"--load must be one of {', '.join(LOADS)}, got {kind!r}")
+        self.kind, self.policy_dir, self.work_dir = kind, policy_dir, work_dir
+        self.cores = os.cpu_count() or 1
+        self.procs: list[subprocess.Popen] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.description = {"none": "idle (nothing else started by the benchmark)",
+                            "eval": f"cmrl eval --protocol quick --policy {policy_dir} on all {self.cores} cores",
+                            "busy": f"{self.cores} busy-loop processes (one per core)"}[kind]
+
+    def _eval_forever(self) -> None:
+        cmd = [sys.executable, "-m", "cmrl_ti.cli.main", "eval", "--policy", self.policy_dir, "--protocol", "quick",
+               "--envs", "mixed", "--plan-cache", "off", "--out", str(self.work_dir)]
+        while not self._stop.is_set():
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            self.procs = [proc]
+            while proc.poll() is None and not self._stop.wait(0.2):
+                pass
+
+    def __enter__(self) -> CompetingLoad:
+        if self.kind == "busy":
+            self.procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(self.cores)]
+        elif self.kind == "eval":
+            self._thread = threading.Thread(target=self._eval_forever, daemon=True)
+            self._thread.start()
+            time.sleep(8.0)  # past its start-up (imports, Taichi), into the flying
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        for proc in self.procs:
+            proc.kill()
+            proc.wait(10)
+        if self._thread is not None:
+            self._thread.join(10)
+
+
 def _echo_node(vehicle: str, listen: str, connect: str) -> None:
     """The transport floor's far end: every depth frame answered at once with a zero command."""
     from . import messages as m

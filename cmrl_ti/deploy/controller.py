@@ -47,6 +47,11 @@ class OnnxPolicy:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        # No busy-waiting worker threads: on a loaded companion computer a spinning pool steals the cores the
+        # camera driver and the estimator need, and a 10 Hz node gains nothing from it.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
         path = Path(folder) / manifest["params"].get("onnx", "policy.onnx")
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         names = [i.name for i in self.session.get_inputs()]

@@ -43,16 +43,37 @@ def run_policy(policy_spec: str, cfg: Config, *, vehicle: str = "uav0", runtime:
     node = Node("policy", vehicle, **net)
     lock = threading.Lock()
     latencies: list[float] = []
+    inbox: dict[str, Any] = {"frame": None}  # the newest decoded depth frame, not yet answered
+    wake = threading.Condition()
+    halt = stop or threading.Event()
 
     def on_depth(frame: messages.DepthFrame, t_ns: int) -> None:
-        with lock:
-            out = core.on_depth(frame, t_ns)
-            if out is None:
-                return
-            cmd = messages.Command(node.header("cmd"), core.goal.goal_id, out[:3], out[3], frame.header.stamp_ns)
-        node.publish("cmd", cmd)
-        latencies.append((time.time_ns() - frame.header.stamp_ns) * 1e-6)
-        del latencies[:-100]
+        # Receive callbacks only hand over decoded messages; inference runs on the worker below, so zenoh's
+        # threads never wait for the network. A frame that arrives before the previous one was answered
+        # replaces it (the older one is counted as dropped).
+        with wake:
+            if inbox["frame"] is not None:
+                node.rejected["superseded"] += 1
+            inbox["frame"] = (frame, t_ns)
+            wake.notify()
+
+    def worker() -> None:
+        while not halt.is_set():
+            with wake:
+                if inbox["frame"] is None:
+                    wake.wait(0.1)
+                item, inbox["frame"] = inbox["frame"], None
+            if item is None:
+                continue
+            frame, t_ns = item
+            with lock:
+                out = core.on_depth(frame, t_ns)
+                if out is None:
+                    continue
+                cmd = messages.Command(node.header("cmd"), core.goal.goal_id, out[:3], out[3], frame.header.stamp_ns)
+            node.publish("cmd", cmd)
+            latencies.append((time.time_ns() - frame.header.stamp_ns) * 1e-6)
+            del latencies[:-100]
 
     def on_odom(msg, t_ns):
         with lock:
@@ -65,6 +86,8 @@ def run_policy(policy_spec: str, cfg: Config, *, vehicle: str = "uav0", runtime:
     node.subscribe("depth", on_depth)
     node.subscribe("odom", on_odom)
     node.subscribe("goal", on_goal)
+    inference = threading.Thread(target=worker, name="policy-inference", daemon=True)
+    inference.start()
 
     def body(now: float) -> bool:
         node.tick()
@@ -79,8 +102,10 @@ def run_policy(policy_spec: str, cfg: Config, *, vehicle: str = "uav0", runtime:
         return True
 
     try:
-        run_loop(cfg.dynamics.control_hz, body, stop)
+        run_loop(cfg.dynamics.control_hz, body, halt)
     finally:
+        halt.set()
+        inference.join(2.0)
         node.close()
 
 

@@ -30,12 +30,57 @@ def key(vehicle: str, topic: str) -> str:
     return f"cmrl/{vehicle}/{topic}"
 
 
+_HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_PATH_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
+
+
+def check_endpoint(text: str, flag: str = "--connect") -> str:
+    """Validate a zenoh endpoint (``tcp/HOST:PORT``, ``udp/...``, ``tls/...``, ``quic/...``, ``ws/...`` or a
+    path protocol such as ``unixsock-stream/PATH``) before any session opens: zenoh retries a malformed or
+    unresolvable ``connect`` endpoint forever, silently. Raises ``ValueError`` naming ``flag``."""
+    import socket
+
+    proto, sep, rest = text.partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    example = "e.g. tcp/127.0.0.1:7447"
+    if not sep or not proto or not address:
+        raise ValueError(f"{flag} {text!r}: expected PROTOCOL/ADDRESS, {example}")
+    if proto in _PATH_PROTOCOLS:
+        return text
+    if proto not in _HOST_PORT_PROTOCOLS:
+        raise ValueError(f"{flag} {text!r}: unknown protocol {proto!r}; one of "
+                         f"{', '.join(_HOST_PORT_PROTOCOLS + _PATH_PROTOCOLS)}")
+    host, colon, port = address.rpartition(":")
+    host = host.removeprefix("[").removesuffix("]")
+    low = 0 if flag == "--listen" else 1  # listening on port 0 takes any free port
+    if not colon or not host or not port.isdigit() or not low <= int(port) <= 65535:
+        raise ValueError(f"{flag} {text!r}: expected {proto}/HOST:PORT with a port {low}-65535, {example}")
+    try:
+        socket.getaddrinfo(host, int(port))
+    except socket.gaierror as exc:
+        raise ValueError(f"{flag} {text!r}: cannot resolve host {host!r} ({exc.strerror})") from None
+    return text
+
+
 def loopback_config(listen: Sequence[str] = (), connect: Sequence[str] = (), config_file: str | Path | None = None):
-    """A zenoh ``Config``: from ``config_file`` if given, else peer mode on the given endpoints, no multicast."""
+    """A zenoh ``Config``: from ``config_file`` if given, else peer mode on the given endpoints, no multicast.
+    Every endpoint is checked first (:func:`check_endpoint`); a missing or broken file raises ``ValueError``."""
     import zenoh
 
     if config_file is not None:
-        return zenoh.Config.from_file(str(config_file))
+        path = Path(config_file)
+        if not path.is_file():
+            raise ValueError(f"--zenoh-config {path}: no such file")
+        try:
+            return zenoh.Config.from_file(str(path))
+        except zenoh.ZError as exc:
+            detail = " ".join(str(exc).split())  # zenoh's parser message spans lines and may quote the file
+            detail = detail if len(detail) <= 300 else detail[:300] + " ..."
+            raise ValueError(f"--zenoh-config {path}: not a valid zenoh configuration ({detail})") from None
+    for e in listen:
+        check_endpoint(e, "--listen")
+    for e in connect:
+        check_endpoint(e, "--connect")
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -58,7 +103,12 @@ class Node:
         import zenoh
 
         self.name, self.vehicle = name, vehicle
-        self.session = zenoh.open(loopback_config(listen, connect, config_file))
+        conf = loopback_config(listen, connect, config_file)
+        try:
+            self.session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            where = f"--zenoh-config {config_file}" if config_file else f"listen {list(listen)}, connect {list(connect)}"
+            raise ValueError(f"zenoh: cannot open a session with {where} ({' '.join(str(exc).split())})") from None
         self.rejected: Counter[str] = Counter()
         self.lock = threading.Lock()
         self._pubs: dict[str, Any] = {}

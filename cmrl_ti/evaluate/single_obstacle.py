@@ -108,7 +108,8 @@ def build_single_obstacle_plan(cfg: Config, *, flights: int = 2, seed: int = 0,
                     scenes.append(Scene(cylinders_m=cyl, room_min_m=a.room_min_m, room_max_m=a.room_max_m,
                                         start_m=tuple(start), goal_m=tuple(goal), preset="custom", radius_m=0.0,
                                         seed=derive_seed(seed, "single-obstacle-scene", len(scenes)),
-                                        shortest_path_m=length, body_radius_m=body, min_altitude_m=a.min_altitude_m))
+                                        shortest_path_m=length, body_radius_m=body,
+                                        min_altitude_m=a.min_altitude_m).validate("single-obstacle scene"))
                     starts.append(start), goals.append(goal), lengths.append(length)
                     dia.append(d), dist.append(s_along), off.append(offset)
     n = len(scenes)

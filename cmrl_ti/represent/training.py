@@ -32,6 +32,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch.utils.tensorboard import SummaryWriter
 
 from ..config import MemoryConfig, VAEConfig
+from ..fileio import load_checkpoint
 from ..config_io import to_dict
 from ..policy import sha256_file
 from .checkpoint import with_hash
@@ -231,7 +232,7 @@ class _Resume:
     def load(self, model: torch.nn.Module, opt, sched, gen: torch.Generator) -> dict[str, Any] | None:
         if not self.path.is_file():
             return None
-        st = torch.load(self.path, map_location="cpu", weights_only=False)
+        st = load_checkpoint(self.path)
         if st.get("key") != self.key:
             return None
         model.load_state_dict(st["model"])

@@ -28,12 +28,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.stats import qmc
 
-from cmrl_ti.config import AirframeConfig, ArenaConfig, Config, scene_preset
+from cmrl_ti.config import AirframeConfig, ArenaConfig, Config, EpisodeConfig, scene_preset
 
-from ..fileio import atomic_write_text
+from ..fileio import atomic_write_text, read_text
 from .paths import shortest_path, shortest_path_length_m
 
-__all__ = ["SCENE_FORMAT", "Scene", "derive_seed", "generate_pool", "generate_scene", "shortest_path",
+__all__ = ["SCENE_FORMAT", "Scene", "check_geometry", "derive_seed", "generate_pool", "generate_scene", "shortest_path",
            "shortest_path_length_m"]
 
 SCENE_FORMAT = "cmrl-scene/1"
@@ -104,11 +104,77 @@ def _parse_cylinders(value: Any, source: str) -> np.ndarray:
         key = f'"cylinders"[{i}]'
         if not isinstance(row, list) or len(row) != 3:
             _fail(source, key, f"expected a row [x_m, y_m, radius_m] of 3 numbers, got {row!r}")
-        x, y, r = (_number(v, source, key) for v in row)
-        if r <= 0:
-            _fail(source, key, f"radius must be positive, got {r!r}")
-        rows.append((x, y, r))
+        rows.append(tuple(_number(v, source, key) for v in row))
     return np.array(rows, dtype=np.float64).reshape(-1, 3)
+
+
+MAX_ROOM_SIZE_M = 1000.0
+"""Largest accepted room extent along any axis."""
+MAX_CYLINDER_RADIUS_M = 100.0
+"""Largest accepted cylinder radius."""
+MAX_BODY_RADIUS_M = 5.0
+"""Largest accepted ``body_radius_m``."""
+
+
+def check_geometry(cylinders_m: np.ndarray, room_min_m, room_max_m, start_m, goal_m, *, body_radius_m: float,
+                   min_altitude_m: float, shortest_path_m: float | None, source: str = "scene",
+                   arrive_radius_m: float = EpisodeConfig.arrive_radius_m) -> None:
+    """Every rule a scene must meet, whoever made it; raises ``ValueError`` naming ``source`` and the field.
+
+    Rules: finite numbers; a room of positive extent up to :data:`MAX_ROOM_SIZE_M` per axis; cylinder radii
+    in (0, :data:`MAX_CYLINDER_RADIUS_M`] with centres inside the room; a body radius in (0,
+    :data:`MAX_BODY_RADIUS_M`]; a minimum altitude inside the room with room for the body above it; start and
+    goal inside the flight region (walls and ceiling at least the body radius away, at or above the minimum
+    altitude) and clear of every cylinder by the body radius; start and goal further apart than the arrival
+    radius; a stored shortest path no shorter than the straight line.
+    """
+    cyl = np.asarray(cylinders_m, dtype=np.float64).reshape(-1, 3)
+    lo, hi = np.asarray(room_min_m, np.float64), np.asarray(room_max_m, np.float64)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        _fail(source, '"room"', "values must be finite")
+    if not np.all(lo < hi):
+        _fail(source, '"room"', f"min_m {lo.tolist()} must be below max_m {hi.tolist()} on every axis")
+    if np.any(hi - lo > MAX_ROOM_SIZE_M):
+        _fail(source, '"room"', f"extent {(hi - lo).tolist()} m exceeds {MAX_ROOM_SIZE_M:g} m on an axis")
+    if not (math.isfinite(body_radius_m) and 0 < body_radius_m <= MAX_BODY_RADIUS_M):
+        _fail(source, '"body_radius_m"', f"must be in (0, {MAX_BODY_RADIUS_M:g}] m, got {body_radius_m}")
+    if not (math.isfinite(min_altitude_m) and lo[2] <= min_altitude_m < hi[2] - body_radius_m):
+        _fail(source, '"min_altitude_m"', f"must lie in [{lo[2]:g}, {hi[2] - body_radius_m:g}) m (the room "
+              f"height less the body radius), got {min_altitude_m}")
+    for i, (x, y, r) in enumerate(cyl):
+        key = f'"cylinders"[{i}]'
+        if not all(math.isfinite(v) for v in (x, y, r)):
+            _fail(source, key, f"values must be finite, got {[x, y, r]}")
+        if not 0 < r <= MAX_CYLINDER_RADIUS_M:
+            _fail(source, key, f"radius must be in (0, {MAX_CYLINDER_RADIUS_M:g}] m, got {r}")
+        if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1]):
+            _fail(source, key, f"centre ({x:g}, {y:g}) lies outside the room {lo[:2].tolist()} .. {hi[:2].tolist()}")
+    ends = {"start_m": np.asarray(start_m, np.float64), "goal_m": np.asarray(goal_m, np.float64)}
+    for key, p in ends.items():
+        if not np.all(np.isfinite(p)):
+            _fail(source, f'"{key}"', f"values must be finite, got {p.tolist()}")
+        inner_lo = np.array([lo[0] + body_radius_m, lo[1] + body_radius_m, min_altitude_m])
+        inner_hi = hi - body_radius_m
+        if not (np.all(p >= inner_lo) and np.all(p <= inner_hi)):
+            _fail(source, f'"{key}"', f"{p.tolist()} lies outside the flight region {inner_lo.tolist()} .. "
+                  f"{inner_hi.tolist()} (walls and ceiling at least body_radius_m {body_radius_m:g} m away, "
+                  f"z >= min_altitude_m)")
+        if len(cyl):
+            gap = np.hypot(cyl[:, 0] - p[0], cyl[:, 1] - p[1]) - cyl[:, 2]
+            j = int(np.argmin(gap))
+            if gap[j] < 0:
+                _fail(source, f'"{key}"', f"{p.tolist()} lies inside cylinder {j}")
+            if gap[j] < body_radius_m:
+                _fail(source, f'"{key}"', f"{p.tolist()} is {gap[j]:.3f} m from the surface of cylinder {j}, "
+                      f"closer than body_radius_m {body_radius_m:g}")
+    straight = float(np.linalg.norm(ends["goal_m"] - ends["start_m"]))
+    if not straight > arrive_radius_m:
+        _fail(source, '"goal_m"', f"is {straight:.3f} m from start_m, not further than the arrival radius "
+              f"{arrive_radius_m:g} m")
+    if shortest_path_m is not None:
+        if not math.isfinite(shortest_path_m) or shortest_path_m < straight * (1 - 1e-9) - 1e-9:
+            _fail(source, '"shortest_path_m"', f"{shortest_path_m} is shorter than the straight line "
+                  f"{straight:.3f} m from start_m to goal_m (omit it to have it computed)")
 
 
 _REQUIRED_KEYS = ("format", "cylinders", "room", "start_m", "goal_m")
@@ -183,6 +249,13 @@ class Scene:
         """3-D distance from start to goal (a lower bound of ``shortest_path_m``)."""
         return math.dist(self.start_m, self.goal_m)
 
+    def validate(self, source: str = "scene") -> Scene:
+        """Check every rule of :func:`check_geometry` (raises ``ValueError`` naming the field); returns self."""
+        check_geometry(self.cylinders_m, self.room_min_m, self.room_max_m, self.start_m, self.goal_m,
+                       body_radius_m=self.body_radius_m, min_altitude_m=self.min_altitude_m,
+                       shortest_path_m=self.shortest_path_m, source=source)
+        return self
+
     def to_json_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict (format ``cmrl-scene/1``)."""
         return {
@@ -227,14 +300,7 @@ class Scene:
             _fail(source, '"room"', f'expected {{"min_m": [x, y, z], "max_m": [x, y, z]}}, got {room!r}')
         room_min = _vec3(room["min_m"], source, '"room"["min_m"]')
         room_max = _vec3(room["max_m"], source, '"room"["max_m"]')
-        if not all(a < b for a, b in zip(room_min, room_max)):
-            _fail(source, '"room"', f"min_m {list(room_min)} must be below max_m {list(room_max)} on every axis")
-        points = {}
-        for key in ("start_m", "goal_m"):
-            p = _vec3(d[key], source, f'"{key}"')
-            if not all(lo <= v <= hi for v, lo, hi in zip(p, room_min, room_max)):
-                _fail(source, f'"{key}"', f"{list(p)} lies outside the room {list(room_min)} .. {list(room_max)}")
-            points[key] = p
+        points = {key: _vec3(d[key], source, f'"{key}"') for key in ("start_m", "goal_m")}
         preset = d.get("preset", "custom")
         if not isinstance(preset, str):
             _fail(source, '"preset"', f"expected a string, got {preset!r}")
@@ -249,6 +315,11 @@ class Scene:
                 _fail(source, f'"{key}"', f"must be {'positive' if key == 'body_radius_m' else '>= 0'}, got {value}")
             floats[key] = value
         length = d.get("shortest_path_m")
+        if length is not None:
+            length = _number(length, source, '"shortest_path_m"')
+        check_geometry(cylinders, room_min, room_max, points["start_m"], points["goal_m"],
+                       body_radius_m=floats["body_radius_m"], min_altitude_m=floats["min_altitude_m"],
+                       shortest_path_m=length, source=source)
         if length is None:
             arena = dataclasses.replace(ArenaConfig(), room_min_m=room_min, room_max_m=room_max)
             length = shortest_path_length_m(cylinders, points["start_m"], points["goal_m"], arena=arena,
@@ -256,8 +327,6 @@ class Scene:
             if length is None:
                 _fail(source, '"cylinders"', "no collision-free path from start_m to goal_m for body radius "
                       f"{floats['body_radius_m']} m")
-        elif _number(length, source, '"shortest_path_m"') < 0:
-            _fail(source, '"shortest_path_m"', f"must be >= 0, got {length}")
         return cls(cylinders_m=cylinders, room_min_m=room_min, room_max_m=room_max, start_m=points["start_m"],
                    goal_m=points["goal_m"], preset=preset, seed=seed, shortest_path_m=length, **floats)
 
@@ -283,7 +352,7 @@ class Scene:
             ValueError: if the file is not JSON or fails validation (the message names the key).
         """
         path = Path(path)
-        text = path.read_text()
+        text = read_text(path, "scene file")
         try:
             d = json.loads(text)
         except json.JSONDecodeError as exc:
@@ -418,7 +487,8 @@ def generate_scene(preset: str, radius_m: float, seed: int, *, arena: ArenaConfi
         if length is not None:
             return Scene(cylinders_m=cyl, room_min_m=arena.room_min_m, room_max_m=arena.room_max_m,
                          start_m=tuple(start), goal_m=tuple(goal), preset=preset, radius_m=radius_m, seed=int(seed),
-                         shortest_path_m=length, body_radius_m=body_radius_m, min_altitude_m=arena.min_altitude_m)
+                         shortest_path_m=length, body_radius_m=body_radius_m,
+                         min_altitude_m=arena.min_altitude_m).validate(f"{preset} scene (seed {seed})")
     raise RuntimeError(f"no solvable {preset} layout (radius {radius_m} m, seed {seed}) in {max_attempts} attempts")
 
 

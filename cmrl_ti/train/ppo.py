@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from ..config import Config
+from ..fileio import load_checkpoint
 from ..represent.encoder import FrozenEncoder
 from ..represent.vae import atomic_save
 from ..sim.scene_batch import SceneBatch
@@ -71,7 +72,9 @@ def select_best(curve: list[dict[str, Any]]) -> int | None:
 
 
 def _rng_state() -> dict[str, Any]:
-    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    name, keys, pos, has_gauss, gauss = np.random.get_state()  # numpy's array as a list: a plain checkpoint
+    state = {"python": random.getstate(), "numpy": (name, keys.tolist(), pos, has_gauss, gauss),
+             "torch": torch.get_rng_state()}
     if torch.cuda.is_available() and torch.cuda.is_initialized():  # action sampling on the GPU draws from here
         state["cuda"] = torch.cuda.get_rng_state()
     return state
@@ -79,7 +82,8 @@ def _rng_state() -> dict[str, Any]:
 
 def _set_rng_state(state: dict[str, Any]) -> None:
     random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
+    name, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state(state["cuda"])
@@ -151,7 +155,7 @@ class PPOTrainer:
         if not self.checkpoint_path.is_file():
             return
         # On the CPU: RNG states must stay CPU tensors; rsl-rl's load moves weights and optimiser state over.
-        ckpt = torch.load(self.checkpoint_path, map_location="cpu", weights_only=False)
+        ckpt = load_checkpoint(self.checkpoint_path)
         self.runner.alg.load(ckpt["ppo"], None, True)
         self.iteration, self.curve, self.wall_s = ckpt["iteration"], ckpt["curve"], ckpt["wall_s"]
         self.env_steps = int(ckpt.get("env_steps", self.iteration * self.steps_per_iteration))
