@@ -43,7 +43,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     hil.add_argument("--flights", type=int, default=1, help="flights per scene (the scene's own start/goal first)")
     hil.add_argument("--seed", type=int, default=0, help="seed of the extra flights' endpoints")
     hil.add_argument("--out", default=None, help="folder for flights.json")
+    hil.add_argument("--mavlink", default=None, metavar="ENDPOINT",
+                     help="play a MAVLink autopilot at this endpoint (e.g. udpin:127.0.0.1:14540): offboard "
+                          "setpoints in, LOCAL_POSITION_NED / ATTITUDE out, instead of zenoh setpoints and odometry")
     hil.set_defaults(func=run_hil)
+    mav = dsub.add_parser("mavlink", parents=parents, help="shaper setpoints -> MAVLink autopilot, its odometry back",
+                          description="Stream the shaper's setpoints to a PX4 / ArduPilot flight controller as "
+                                      "SET_POSITION_TARGET_LOCAL_NED and publish its LOCAL_POSITION_NED + ATTITUDE "
+                                      "as odometry. Never arms or changes mode unless asked; stops streaming when "
+                                      "the shaper fails safe or goes silent, so the autopilot's failsafe engages.")
+    mav.add_argument("--mavlink", default="udpout:127.0.0.1:14540", metavar="ENDPOINT",
+                     help="autopilot link: udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT or a serial device "
+                          "such as /dev/ttyACM0,921600 (default udpout:127.0.0.1:14540, loopback)")
+    mav.add_argument("--arm", action="store_true", help="send an arming command once setpoints stream")
+    mav.add_argument("--offboard", action="store_true", help="request PX4 OFFBOARD mode once setpoints stream")
+    mav.add_argument("--wait", type=float, default=10.0, metavar="S",
+                     help="seconds to wait for the autopilot's heartbeat and position estimate (default 10)")
+    mav.set_defaults(func=run_mavlink)
     rec = dsub.add_parser("record", parents=parents, help="record received depth + odometry as a dataset")
     rec.add_argument("--out", required=True, help="dataset folder to create")
     rec.add_argument("--duration", type=float, default=None, help="seconds to record (default: until Ctrl-C)")
@@ -55,6 +71,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--runtime", choices=("torch", "onnx"), default="onnx", help="policy node's engine (default onnx)")
     run.add_argument("--vehicle", default="uav0", help="vehicle name")
     run.add_argument("--out", default="out/deploy", help="logs and flights.json (default out/deploy)")
+    run.add_argument("--link", choices=("zenoh", "mavlink"), default="zenoh",
+                     help="vehicle link: zenoh (default) or mavlink (the vehicle plays a MAVLink autopilot and a "
+                          "mavlink node bridges it)")
     run.set_defaults(func=run_all)
 
 
@@ -125,14 +144,43 @@ def run_hil(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     scenes = [Scene.load(s) for s in args.scene]
     check_network(args)
+    if args.mavlink is not None:
+        from cmrl_ti.deploy.mavlink import check_endpoint
+
+        check_endpoint(args.mavlink)
     if args.out is not None:
         output_dir(args.out)
     _priority(args)
     runtime.init("cpu", cpu_threads=args.threads or 1)
-    reports = node(cfg, scenes, _flights(scenes, cfg, args.flights, args.seed), vehicle=args.vehicle,
-                   out_dir=args.out, log=_log, **_net(args))
+    autopilot = None
+    if args.mavlink is not None:
+        from cmrl_ti.deploy.mavlink import MavlinkAutopilot
+
+        autopilot = MavlinkAutopilot(args.mavlink, max_age_s=cfg.deploy.command_timeout_s)
+    try:
+        reports = node(cfg, scenes, _flights(scenes, cfg, args.flights, args.seed), vehicle=args.vehicle,
+                       out_dir=args.out, log=_log, autopilot=autopilot,
+                       wait_for=("policy", "shaper", "mavlink") if autopilot else ("policy", "shaper"), **_net(args))
+    finally:
+        if autopilot is not None:
+            autopilot.close()
     ok = sum(r["outcome"] == "arrive" for r in reports)
     _log(f"hil: {ok}/{len(reports)} flights reached the goal")
+    return 0
+
+
+def run_mavlink(args: argparse.Namespace) -> int:
+    from cmrl_ti.deploy.mavlink import check_endpoint
+    from cmrl_ti.deploy.mavlink import run_mavlink as node
+
+    cfg = build_config(args)
+    check_network(args)
+    check_endpoint(args.mavlink)
+    if not args.wait > 0:
+        raise CommandError(f"--wait must be positive, got {args.wait}")
+    _priority(args)
+    node(cfg, args.mavlink, vehicle=args.vehicle, arm=args.arm, offboard=args.offboard, wait_s=args.wait, log=_log,
+         **_net(args))
     return 0
 
 
@@ -169,7 +217,7 @@ def run_all(args: argparse.Namespace) -> int:
     if args.profile:
         passthrough += ["--profile", args.profile]
     reports = launch(args.policy, args.scene, args.out, flights=args.flights, vehicle=args.vehicle,
-                     config_args=passthrough, runtime=args.runtime)
+                     config_args=passthrough, runtime=args.runtime, link=args.link)
     for r in reports:
         print(f"flight {r['flight']}: {r['outcome']} after {r['time_s']:.1f} s, {r['path_m']:.1f} m, depth->command "
               f"p99 {r['depth_to_command_ms_p99']:.1f} ms")

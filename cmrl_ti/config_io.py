@@ -90,12 +90,30 @@ def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> An
     if unknown:
         raise ConfigError(f"{dotted(unknown[0])}: unknown key; valid keys here: {', '.join(sorted(names))}")
     kwargs = {}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     for name, value in data.items():
+        default = _field_default(fields[name])
+        if dataclasses.is_dataclass(hints[name]) and dataclasses.is_dataclass(default) and isinstance(value, Mapping):
+            value = _merged(to_dict(default), value)  # a partial section keeps the field's own defaults
         kwargs[name] = _convert(hints[name], value, dotted(name))
     try:
         return cls(**kwargs)
     except ConfigError as exc:
         raise ConfigError(f"{prefix}.{exc}" if prefix else str(exc)) from None
+
+
+def _field_default(f: dataclasses.Field) -> Any:
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None if f.default is dataclasses.MISSING else f.default
+
+
+def _merged(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``over`` on top of ``base``, section by section."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 
@@ -79,3 +80,24 @@ def test_unknown_top_level_key_and_bad_file(tmp_path):
         load_config(bad)
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(tmp_path / "missing.yaml")
+
+
+def test_partial_sections_keep_their_defaults(tmp_path):
+    """A YAML section that names one field of a nested block keeps that block's other defaults."""
+    path = tmp_path / "partial.yaml"
+    path.write_text("train:\n  final:\n    select: last\n")
+    cfg = load_config(path)
+    assert cfg.train.final.select == "last"
+    assert cfg.train.final.max_iterations == Config().train.final.max_iterations
+
+
+def test_paper_configuration_undoes_every_departure():
+    root = Path(__file__).resolve().parents[1]
+    paper = load_config(root / "assets" / "configs" / "paper.yaml")
+    default = Config()
+    assert default.scene.radius_range_m is not None and paper.scene.radius_range_m is None
+    assert paper.scene.resolved_radius_m == 3.5
+    assert default.train.final_radius_range_m is not None and paper.train.final_radius_range_m is None
+    assert (paper.train.final.select, paper.train.eval_protocol) == ("last", "training")
+    assert paper.train.coverage.noisy_fraction == paper.train.coverage.wall_fraction == 0.0
+    assert paper.represent.memory.carry_state is False

@@ -468,3 +468,18 @@ def test_killed_fit_resumes_at_its_next_epoch_and_matches_an_uninterrupted_one(t
     other = train_vae(raw, ca, episode, 10.0, dataclasses.replace(cfg, max_epochs=1), tmp_path / "killed",
                       progress=False, log_images_every=0)
     assert other["epochs"] == 1
+
+
+def test_actor_hash_covers_its_weights(tmp_path):
+    """Zeroing an actor's weights (or editing one value) fails Actor.load itself, not only the manifest."""
+    from cmrl_ti.train.actor import Actor
+
+    actor = Actor(20, (8, 8), "relu", 4)
+    actor.save(tmp_path / "actor.pt", tmp_path / "actor.json")
+    Actor.load(tmp_path / "actor.pt", tmp_path / "actor.json")  # intact: loads
+    weights = torch.load(tmp_path / "actor.pt", weights_only=True)
+    for tampered in ({k: torch.zeros_like(v) for k, v in weights.items()},
+                     {**weights, "obs_mean": weights["obs_mean"] + 1.0}):
+        torch.save(tampered, tmp_path / "actor.pt")
+        with pytest.raises(ValueError, match="fails its content hash check"):
+            Actor.load(tmp_path / "actor.pt", tmp_path / "actor.json")

@@ -328,3 +328,19 @@ def test_final_stage_exports_the_best_evaluated_actor(cmrl_run):
     assert final["best_iteration"] == chosen["iteration"] and final["best_success_mean"] == chosen["success_mean"]
     folder = pipe.out_dir / "final" / "best" / f"iteration-{chosen['iteration']:05d}"
     assert (pipe.out_dir / "final" / "actor.pt").read_bytes() == (folder / "actor.pt").read_bytes()
+
+
+def test_final_stage_pool_uses_its_own_density_range(rt, tmp_path):
+    """Stages 1-2 fly scene.radius_range_m; the final stage flies train.final_radius_range_m (nominal sizes)."""
+    from cmrl_ti.train.pipeline import Pipeline
+
+    cfg = load_config(None, ["scene.pool_size=12", "train.final_radius_range_m=[1.6,2.0]"])
+    pipe = Pipeline(cfg, "cmrl", tmp_path / "run", device=rt.torch_device, progress=False)
+    first = [s.radius_m for s in pipe.pool().scenes]
+    final = [s.radius_m for s in pipe.final_pool().scenes]
+    assert min(first) >= 2.0 and max(first) <= 4.0 and max(first) > 2.0
+    assert min(final) >= 1.6 and max(final) <= 2.0
+    assert all(s.preset == "nominal" for s in pipe.final_pool().scenes)
+    same = Pipeline(load_config(None, ["scene.pool_size=12", "train.final_radius_range_m=null"]), "cmrl",
+                    tmp_path / "run2", device=rt.torch_device, progress=False)
+    assert same.final_pool() is same.pool()

@@ -5,6 +5,7 @@ scene:
   radius_range_m: null          # one Poisson radius, the nominal preset's 3.5 m (defaults: 2.0-4.0 m)
 train:
   eval_protocol: training       # periodic evaluation in nominal layouts at 3.5 m only (defaults: 2.0-3.5 m)
+  final_radius_range_m: null    # the final stage flies the same pool as stage 1 (defaults: 1.6-4.0 m)
   final:
     select: last                # export the last actor (defaults: the best validation checkpoint)
   coverage:                     # stage 2 records the initial policy alone (defaults: noise, yaw, wall flights)

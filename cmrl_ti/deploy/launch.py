@@ -48,39 +48,49 @@ def stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
 
 
 def launch(policy: str, scene: str | Sequence[str], out_dir: str | Path, *, flights: int = 1, vehicle: str = "uav0",
-           config_args: Sequence[str] = (), runtime: str = "onnx", timeout_s: float = 900.0) -> list[dict[str, Any]]:
-    """Run the three nodes; returns the vehicle's flight reports (``flights.json``)."""
+           config_args: Sequence[str] = (), runtime: str = "onnx", timeout_s: float = 900.0,
+           link: str = "zenoh") -> list[dict[str, Any]]:
+    """Run the three nodes (four with ``link="mavlink"``: the vehicle then plays a MAVLink autopilot and a
+    ``deploy mavlink`` node bridges setpoints and odometry); returns the vehicle's flight reports."""
+    if link not in ("zenoh", "mavlink"):
+        raise ValueError(f"--link must be zenoh or mavlink, got {link!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scenes = [scene] if isinstance(scene, (str, Path)) else list(scene)
     scene_args = [a for s in scenes for a in ("--scene", str(s))]
     # A full mesh on loopback: every node listens on its own port and connects to the ones started before
     # it (zenoh peers do not route for each other).
-    ports = {name: free_port() for name in ("hil", "shaper", "policy")}
+    order = ("hil", "shaper", "mavlink", "policy") if link == "mavlink" else ("hil", "shaper", "policy")
+    ports = {name: free_port() for name in order}
     ep = {name: f"tcp/127.0.0.1:{p}" for name, p in ports.items()}
     port = ports["hil"]
     base = [sys.executable, "-m", "cmrl_ti.cli.main", "deploy"]
     common = ["--vehicle", vehicle, *config_args]
+    mav_port = free_port()
+    connect = lambda name: [a for other in order[:order.index(name)] for a in ("--connect", ep[other])]  # noqa: E731
     specs = {
-        "hil": [*base, "hil", *scene_args, "--flights", str(flights), "--out", str(out),
-                "--listen", ep["hil"], *common],
-        "shaper": [*base, "shaper", "--listen", ep["shaper"], "--connect", ep["hil"], *common],
+        "hil": [*base, "hil", *scene_args, "--flights", str(flights), "--out", str(out), "--listen", ep["hil"],
+                *(["--mavlink", f"udpin:127.0.0.1:{mav_port}"] if link == "mavlink" else []), *common],
+        "shaper": [*base, "shaper", "--listen", ep["shaper"], *connect("shaper"), *common],
+        "mavlink": [*base, "mavlink", "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--listen", ep["mavlink"],
+                    *connect("mavlink"), *common],
         "policy": [*base, "policy", "--policy", policy, "--runtime", runtime, "--listen", ep["policy"],
-                   "--connect", ep["hil"], "--connect", ep["shaper"], *common],
+                   *connect("policy"), *common],
     }
+    specs = {name: specs[name] for name in order}
     procs: dict[str, subprocess.Popen] = {}
     logs = {name: open(out / f"{name}.log", "w") for name in specs}
     try:
         procs["hil"] = subprocess.Popen(specs["hil"], stdout=logs["hil"], stderr=subprocess.STDOUT)
         if not _wait_port(port, 60.0):
             raise RuntimeError(f"the vehicle node did not open {ep['hil']}; see {out / 'hil.log'}")
-        for name in ("shaper", "policy"):
+        for name in order[1:]:
             procs[name] = subprocess.Popen(specs[name], stdout=logs[name], stderr=subprocess.STDOUT)
-            if name == "shaper" and not _wait_port(ports["shaper"], 60.0):
-                raise RuntimeError(f"the shaper node did not open {ep['shaper']}; see {out / 'shaper.log'}")
+            if name != "policy" and not _wait_port(ports[name], 60.0):
+                raise RuntimeError(f"the {name} node did not open {ep[name]}; see {out / (name + '.log')}")
         t0 = time.monotonic()
         while procs["hil"].poll() is None:
-            for name in ("shaper", "policy"):
+            for name in order[1:]:
                 if procs[name].poll() is not None:
                     raise RuntimeError(f"the {name} node exited with status {procs[name].returncode}; "
                                        f"see {out / (name + '.log')}")

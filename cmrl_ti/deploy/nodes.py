@@ -175,7 +175,7 @@ def run_shaper(cfg: Config, *, vehicle: str = "uav0", stop: threading.Event | No
 def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
             out_dir: str | Path | None = None, wait_for: Sequence[str] = ("policy", "shaper"),
             wait_timeout_s: float = 60.0, stop: threading.Event | None = None,
-            log: Callable[[str], None] = print, **net: Any) -> list[dict[str, Any]]:
+            log: Callable[[str], None] = print, autopilot=None, **net: Any) -> list[dict[str, Any]]:
     """Fly ``flights`` with the simulator as the vehicle; returns one report a flight.
 
     ``scenes`` is a scene or a list of them; each flight is ``(start, goal)`` (first scene) or
@@ -184,6 +184,10 @@ def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
     Waits until the ``wait_for`` nodes publish a status, then for each flight: reset, publish odometry for
     0.3 s, publish the goal, then step at 100 Hz on the newest setpoint of this flight (hold without one),
     render and publish depth at 10 Hz, until an event or the episode time limit.
+
+    ``autopilot`` (a :class:`~cmrl_ti.deploy.mavlink.MavlinkAutopilot`): the vehicle plays a MAVLink
+    autopilot instead: setpoints come from its offboard stream (none fresh: hold) and the state goes out as
+    ``LOCAL_POSITION_NED`` / ``ATTITUDE`` rather than zenoh odometry; depth, goal and reports stay on zenoh.
     """
     from .vehicle import SimVehicle
 
@@ -211,12 +215,17 @@ def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
     for other in wait_for:
         node.subscribe(f"status/{other}", on_status, kind="status")
     t0 = time.monotonic()
+    if autopilot is not None and flights:  # the bridge starts only once the autopilot knows where it is
+        sim.reset(flights[0][0], flights[0][1], int(flights[0][2]) if len(flights[0]) > 2 else 0)
     while not set(wait_for) <= seen:
         if (stop is not None and stop.is_set()) or time.monotonic() - t0 > wait_timeout_s:
             node.close()
             raise TimeoutError(f"nodes {sorted(set(wait_for) - seen)} did not come up in {wait_timeout_s:.0f} s")
         node.publish_status()
-        time.sleep(0.1)
+        for _ in range(5):
+            if autopilot is not None:
+                autopilot.poll(sim.pos_m, sim.vel_mps, sim.euler_rad, sim.omega_radps)
+            time.sleep(0.02)
     scene_json = [sc.to_json_text().encode() for sc in (scenes if isinstance(scenes, (list, tuple)) else [scenes])]
     render_every = max(1, int(round(cfg.deploy.setpoint_hz / cfg.dynamics.control_hz)))
     max_steps = int(round(cfg.episode.max_episode_s * cfg.deploy.setpoint_hz))
@@ -228,6 +237,8 @@ def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
             start, goal = flight[0], flight[1]
             scene_index = int(flight[2]) if len(flight) > 2 else 0
             sim.reset(start, goal, scene_index)
+            if autopilot is not None:
+                autopilot.clear()
             with lock:
                 latencies.clear()
             goal_msg = lambda: messages.Goal(node.header("goal"), goal_id, tuple(float(g) for g in goal))  # noqa: E731
@@ -240,15 +251,21 @@ def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
                 if k == settle or (k > settle and k % int(cfg.deploy.setpoint_hz) == 0):
                     node.publish("goal", goal_msg())
                     node.publish_bytes("scene", scene_json[scene_index])
-                with lock:
-                    sp = latest["setpoint"]
-                sp = sp if (k > settle and sp is not None and sp.goal_id == goal_id and sp.mode != "idle") else None
+                if autopilot is not None:
+                    sp = autopilot.setpoint() if k > settle else None
+                else:
+                    with lock:
+                        sp = latest["setpoint"]
+                    sp = sp if (k > settle and sp is not None and sp.goal_id == goal_id and sp.mode != "idle") else None
                 event = sim.step(sp) if k > settle else None
                 p = sim.pos_m
                 state["path"] += float(np.linalg.norm(p - positions[-1]))
                 positions.append(p)
-                node.publish("odom", messages.Odometry(node.header("odom"), tuple(p), tuple(sim.vel_mps),
-                                                       tuple(sim.euler_rad), tuple(sim.omega_radps)))
+                if autopilot is not None:
+                    autopilot.poll(p, sim.vel_mps, sim.euler_rad, sim.omega_radps)
+                else:
+                    node.publish("odom", messages.Odometry(node.header("odom"), tuple(p), tuple(sim.vel_mps),
+                                                           tuple(sim.euler_rad), tuple(sim.omega_radps)))
                 if k % render_every == 0:
                     node.publish("depth", messages.depth_frame(sim.render(), node._seq["depth"], time.time_ns()))
                     node._seq["depth"] += 1
@@ -278,7 +295,10 @@ def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
                             "start_m": list(map(float, start)), "goal_m": list(map(float, goal)),
                             "depth_to_command_ms_p50": _percentile(lat, 50),
                             "depth_to_command_ms_p99": _percentile(lat, 99), "commands": len(lat),
-                            "positions_m": np.array(positions).round(3).tolist()})
+                            "positions_m": np.array(positions).round(3).tolist(),
+                            **({} if autopilot is None else {"mavlink_setpoints": autopilot.setpoints,
+                                                             "mavlink_commands": [c for c, _ in autopilot.commands],
+                                                             "mavlink_mode_requests": len(autopilot.mode_requests)})})
             log(f"hil: flight {goal_id}: {outcome} after {time_s:.1f} s, {state['path']:.1f} m flown")
     finally:
         node.close()

@@ -16,13 +16,25 @@ import torch
 
 
 def content_hash(weights: dict[str, Any], config: dict[str, Any]) -> str:
-    """sha256 over every tensor (key order of each state dict; key name, then ``tensor.numpy().tobytes()``, C
-    order whatever the memory format) followed by the config as sorted-key JSON (without the hash itself)."""
+    """sha256 over every tensor, then the config as sorted-key JSON (without the hash itself).
+
+    ``weights`` holds nested state dicts under ``"vae"`` / ``"memory"`` (an encoder) and/or tensors at the top
+    level (a flat state dict, such as the actor's). Each tensor contributes its dotted key name, then
+    ``tensor.numpy().tobytes()`` (C order whatever the memory format), in the state dicts' key order. A key that
+    is neither a tensor nor a known part is an error, so no weight can be left out of the hash.
+    """
     h = hashlib.sha256()
     for part in ("vae", "memory"):
         for key, t in (weights.get(part) or {}).items():
             h.update(f"{part}.{key}".encode())
             h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    for key, t in weights.items():
+        if key in ("vae", "memory"):
+            continue
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"content_hash: {key!r} is neither a tensor nor a 'vae' / 'memory' state dict")
+        h.update(key.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
     cfg = {k: v for k, v in config.items() if k != "content_sha256"}
     h.update(json.dumps(cfg, sort_keys=True).encode())
     return h.hexdigest()

@@ -129,6 +129,7 @@ class Pipeline:
         self.progress, self.log = progress and self.ranks.main, log if self.ranks.main else (lambda _: None)
         self.encoder_from = Path(encoder_from) if encoder_from is not None else None
         self._pool = None
+        self._final_pool = None
         self._eval_plan = None
 
     # ------------------------------------------------------------------------------------------------------------------
@@ -175,6 +176,22 @@ class Pipeline:
             self._pool = pack_scenes(generate_pool(self.cfg, self.cfg.scene.pool_size, self.cfg.seed), self.device)
         return self._pool
 
+    def final_pool(self):
+        """The final stage's pool: ``train.final_radius_range_m`` in place of the scene's radius range (the same
+        pool as stages 1-2 when that is None)."""
+        rng = self.cfg.train.final_radius_range_m
+        if rng is None:
+            return self.pool()
+        if self._final_pool is None:
+            import dataclasses
+
+            from ..sim.scene import generate_pool
+            from ..sim.scene_batch import pack_scenes
+
+            cfg = dataclasses.replace(self.cfg, scene=dataclasses.replace(self.cfg.scene, radius_range_m=rng))
+            self._final_pool = pack_scenes(generate_pool(cfg, cfg.scene.pool_size, cfg.seed), self.device)
+        return self._final_pool
+
     def eval_plan(self):
         """The periodic evaluation's flights: the ``training`` protocol on layouts of their own seed."""
         if self._eval_plan is None:
@@ -214,11 +231,11 @@ class Pipeline:
             enc.save(self.out_dir / "encoder")
         return {"skipped": True, "wall_s": 0.0, "encoder_from": str(self.encoder_from)}
 
-    def _ppo(self, stage_cfg, encoder: FrozenEncoder, folder: Path, label: str,
+    def _ppo(self, stage_cfg, encoder: FrozenEncoder, folder: Path, label: str, pool,
              curve_path: Path | None = None) -> dict[str, Any]:
         from .ppo import PPOTrainer
 
-        trainer = PPOTrainer(self.cfg, stage_cfg, self.pool(), encoder, folder, device=self.device,
+        trainer = PPOTrainer(self.cfg, stage_cfg, pool, encoder, folder, device=self.device,
                              seed=self.cfg.seed, eval_plan=self.eval_plan, curve_path=curve_path)
         if trainer.iteration:
             self.log(f"{label}: resuming from iteration {trainer.iteration}")
@@ -244,7 +261,8 @@ class Pipeline:
                                            latent_dim=mem.vae.latent_dim, hidden_dim=mem.memory.hidden_dim,
                                            device=self.device)
             t0 = time.perf_counter()
-            summary = self._ppo(self.cfg.train.initial, encoder, folder / "ppo", "stage 1/5 initial policy")
+            summary = self._ppo(self.cfg.train.initial, encoder, folder / "ppo", "stage 1/5 initial policy",
+                                self.pool())
             actor = summary.pop("actor")
 
             def save() -> dict[str, Any]:
@@ -355,6 +373,7 @@ class Pipeline:
         encoder = FrozenEncoder.load(self.out_dir / "encoder", camera=self.cfg.camera, variant=self.variant,
                                      device=self.device)
         summary = self._ppo(self.cfg.train.final, encoder, folder, f"stage 4/5 final policy ({self.variant})",
+                            self.final_pool(),
                             curve_path=self.out_dir / "curve.csv")  # kept current while training runs
         actor = summary.pop("actor")
 

@@ -165,6 +165,11 @@ class TrainConfig:
     final: PolicyStageConfig = field(default_factory=lambda: PolicyStageConfig(max_iterations=250, select="best"))
     """Stage 4, trained frozen encoder, PPO from scratch (250 iterations, 3.1 M steps); the exported actor is
     the best evaluated one."""
+    final_radius_range_m: tuple[float, float] | None = (1.6, 4.0)
+    """Poisson radii of the final stage's pool (nominal diameters; each scene draws one, as
+    ``scene.radius_range_m``); None: the same pool as stages 1-2. Departure from the paper, measured in
+    ``docs/experiments.md`` (E6): denser layouts for the final policy (free gaps down to about 1.1 m) lift
+    extra-large by 0.06-0.12; stages 1-2 keep 2.0-4.0 m, where the random-encoder policy still learns."""
     eval_seed: int = 10_000
     """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
     eval_protocol: str = "validation"
@@ -176,3 +181,6 @@ class TrainConfig:
                f"must be validation or training, got {self.eval_protocol!r}")
         _check(self.collect_episodes >= 2, "collect_episodes", "must be >= 2 (one is held out)")
         _check(self.collect_envs >= 1, "collect_envs", "must be >= 1")
+        if self.final_radius_range_m is not None:
+            lo, hi = self.final_radius_range_m
+            _check(0 < lo <= hi, "final_radius_range_m", f"need 0 < low <= high, got {self.final_radius_range_m}")
