@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import build_config, config_options, new_dataset_dir, output_file
+from .common import build_config, config_options, new_dataset_dir, output_file, point3
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,6 +23,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--frames-per-shard", type=int, default=2000, help="frames per shard file (default 2000)")
     c.add_argument("--out", required=True, help="dataset folder, e.g. data/NAME (must not hold a dataset)")
     c.set_defaults(func=run_collect)
+    b = dsub.add_parser("import-bag", parents=[config_options()], help="a ROS 2 bag's depth + odometry -> dataset",
+                        description="Read a ROS 2 bag (sqlite3 or mcap, with rosbags: no ROS needed): "
+                                    "sensor_msgs/Image depth (16UC1 mm or 32FC1 m) matched by stamp to "
+                                    "nav_msgs/Odometry, through the deployment depth adapter, written as a "
+                                    "representation dataset that `cmrl train finetune` takes.")
+    b.add_argument("bag", help="bag folder (or .mcap / .db3 file)")
+    b.add_argument("--depth-topic", required=True, help="sensor_msgs/msg/Image topic")
+    b.add_argument("--odom-topic", required=True, help="nav_msgs/msg/Odometry topic")
+    b.add_argument("--goal", type=point3, default=None, metavar="X,Y,Z",
+                   help="goal in the odometry's frame (default: where each episode ends)")
+    b.add_argument("--max-odom-gap", type=float, default=0.1, metavar="S",
+                   help="largest stamp difference between a frame and its odometry (default 0.1 s)")
+    b.add_argument("--out", required=True, help="dataset folder to create")
+    b.set_defaults(func=run_import_bag)
     i = dsub.add_parser("inspect", parents=[config_options()], help="print counts and draw raw / CA pairs")
     i.add_argument("data", help="dataset folder")
     i.add_argument("--png", default=None, help="PNG grid of raw / CA pairs (default: DATA/inspect.png)")
@@ -64,6 +78,25 @@ def run_collect(args: argparse.Namespace) -> int:
                            progress=lambda k: bar.advance(task, k))
     print(f"{manifest['episodes']} episodes, {manifest['frames']} frames in {len(manifest['shards'])} shards "
           f"-> {args.out}")
+    return 0
+
+
+def run_import_bag(args: argparse.Namespace) -> int:
+    from cmrl_ti.deploy.bag import import_bag
+
+    from .common import CommandError
+
+    cfg = build_config(args)
+    if not args.max_odom_gap > 0:
+        raise CommandError(f"--max-odom-gap must be positive, got {args.max_odom_gap}")
+    if not Path(args.bag).exists():
+        raise CommandError(f"{args.bag}: no such bag")
+    new_dataset_dir(args.out)
+    manifest = import_bag(args.bag, args.out, cfg, depth_topic=args.depth_topic, odom_topic=args.odom_topic,
+                          goal_m=args.goal, max_odom_gap_s=args.max_odom_gap)
+    skipped = manifest.get("bag", {}).get("skipped", {})
+    print(f"{manifest['episodes']} episodes, {manifest['frames']} frames -> {args.out}"
+          + (f" (skipped: {', '.join(f'{k} {v}' for k, v in skipped.items() if v)})" if any(skipped.values()) else ""))
     return 0
 
 

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from .common import CommandError, build_config, config_options, new_dataset_dir, output_dir
+from .common import CommandError, build_config, config_options, new_dataset_dir, output_dir, point3
 
 
 def _net_options() -> argparse.ArgumentParser:
@@ -64,6 +64,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--out", required=True, help="dataset folder to create")
     rec.add_argument("--duration", type=float, default=None, help="seconds to record (default: until Ctrl-C)")
     rec.set_defaults(func=run_record)
+    rp = dsub.add_parser("replay", parents=[config_options()], help="the policy open loop on a ROS 2 bag's frames",
+                         description="Feed a bag's depth frames and matched odometry to the policy node's core, "
+                                     "open loop: the commands it would have sent, its inference time, and the "
+                                     "frames skipped or rejected.")
+    rp.add_argument("--bag", required=True, help="ROS 2 bag folder (sqlite3 or mcap)")
+    rp.add_argument("--depth-topic", required=True, help="sensor_msgs/msg/Image topic")
+    rp.add_argument("--odom-topic", required=True, help="nav_msgs/msg/Odometry topic")
+    rp.add_argument("--policy", required=True, help="policy folder")
+    rp.add_argument("--goal", type=point3, default=None, metavar="X,Y,Z", help="goal (default: each episode's end)")
+    rp.add_argument("--runtime", choices=("torch", "onnx"), default="onnx", help="inference engine (default onnx)")
+    rp.add_argument("--out", default=None, help="folder for commands.csv and replay.json")
+    rp.set_defaults(func=run_replay)
     run = dsub.add_parser("run", parents=[config_options()], help="all three nodes on loopback; flight outcomes")
     run.add_argument("--policy", required=True, help="policy folder")
     run.add_argument("--scene", required=True, action="append", help="scene file (repeatable)")
@@ -181,6 +193,35 @@ def run_mavlink(args: argparse.Namespace) -> int:
     _priority(args)
     node(cfg, args.mavlink, vehicle=args.vehicle, arm=args.arm, offboard=args.offboard, wait_s=args.wait, log=_log,
          **_net(args))
+    return 0
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    import csv
+    from pathlib import Path
+
+    from cmrl_ti import runtime
+    from cmrl_ti.deploy.bag import replay_bag
+    from cmrl_ti.policy import read_manifest
+
+    cfg = build_config(args)
+    read_manifest(args.policy)
+    if not Path(args.bag).exists():
+        raise CommandError(f"--bag {args.bag}: no such bag")
+    if args.out is not None:
+        output_dir(args.out)
+    runtime.init("cpu", cpu_threads=args.threads or 1)
+    summary, rows = replay_bag(args.bag, args.policy, cfg, depth_topic=args.depth_topic, odom_topic=args.odom_topic,
+                               goal_m=args.goal, runtime=args.runtime)
+    if args.out is not None:
+        out = Path(args.out)
+        (out / "replay.json").write_text(json.dumps(summary, indent=2) + "\n")
+        keys = ["episode", "stamp_ns", "reason", "acc_x", "acc_y", "acc_z", "yaw_rate"]
+        with open(out / "commands.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, keys)
+            w.writeheader()
+            w.writerows(rows)
+    print(json.dumps(summary, indent=2))
     return 0
 
 

@@ -21,6 +21,19 @@ _created_dirs: list[Path] = []
 """Folders this command created (outermost first): removed again, if still empty, when it fails."""
 
 
+def point3(text: str) -> tuple[float, float, float]:
+    """argparse type: ``x,y,z`` in metres, finite."""
+    import math
+
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected x,y,z in metres, got {text!r}") from None
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected three finite numbers x,y,z, got {text!r}")
+    return values  # type: ignore[return-value]
+
+
 def positive_int(text: str) -> int:
     """argparse type: an integer >= 1."""
     try:
