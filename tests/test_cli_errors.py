@@ -170,6 +170,7 @@ def test_scene_file_mode_follows_the_umask(tmp_path):
     assert stat.S_IMODE((tmp_path / "s.json").stat().st_mode) == 0o640
 
 
+@pytest.mark.slow
 def test_bench_stdout_is_json_alone():
     """Taichi's banner goes to stderr: `cmrl bench ... | jq` works."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}

@@ -269,6 +269,7 @@ def _short_scene(tmp_path):
 
 
 @pytest.mark.skipif(not SHIPPED.is_dir(), reason="no shipped policy")
+@pytest.mark.slow
 def test_loopback_hil_flight_reaches_the_goal(tmp_path):
     from cmrl_ti.deploy.launch import launch
 
@@ -279,6 +280,7 @@ def test_loopback_hil_flight_reaches_the_goal(tmp_path):
     assert reports[0]["commands"] > 10
 
 
+@pytest.mark.slow
 def test_latency_bench_echo_node_answers_every_depth_frame():
     from cmrl_ti.deploy.bench import bench_loopback
 
@@ -288,6 +290,7 @@ def test_latency_bench_echo_node_answers_every_depth_frame():
 
 
 @pytest.mark.skipif(not SHIPPED.is_dir(), reason="no shipped policy")
+@pytest.mark.slow
 def test_killing_the_policy_process_makes_the_vehicle_brake_and_hold(tmp_path, rt):
     from cmrl_ti.deploy import nodes
     from cmrl_ti.deploy.launch import free_port, stop_process

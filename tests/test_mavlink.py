@@ -142,6 +142,7 @@ def test_mavlink_endpoints(text, ok):
 
 
 @pytest.mark.skipif(not SHIPPED.is_dir(), reason="no shipped policy")
+@pytest.mark.slow
 def test_loopback_flight_over_mavlink_reaches_the_goal(tmp_path):
     """policy -> shaper -> mavlink bridge -> HIL autopilot (simulator), all on loopback, in real processes."""
     from conftest import make_scene

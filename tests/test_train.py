@@ -244,6 +244,7 @@ def test_onnx_equals_torch_on_recorded_inputs(rt, tmp_path, memory):
 # ----------------------------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_killed_command_resumes_when_run_again(tmp_path):
     sets = [a for s in TINY if not s.startswith("train.final.max_iterations")
             for a in ("--set", s)] + ["--set", "train.final.max_iterations=30"]
@@ -275,6 +276,7 @@ def test_killed_command_resumes_when_run_again(tmp_path):
 # ----------------------------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_torchrun_with_two_cpu_ranks_trains_one_policy(tmp_path):
     sets = [a for s in TINY for a in ("--set", s)]
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",

@@ -1,1 +1,2 @@
-"""Evaluation: batched flights, metrics, and (later) the paper's protocol, tables and plots."""
+"""Evaluation: batched flights, metrics, the paper's protocol (and the validation and single-obstacle ones),
+tables and plots."""

@@ -1,6 +1,6 @@
 """Fly one episode per environment, in parallel, and measure each flight as it goes.
 
-This is the single rollout loop behind the demo, evaluation and (later) the dashboard: every environment
+This is the rollout loop behind the demo and evaluation: every environment
 is reset into a given scene (and, optionally, given endpoints), then policy and world are stepped until each
 flight has ended (arrival, collision, exceed, divergence or the time limit). Per-flight metrics accumulate
 online, so memory does not grow with the number of steps; full trajectories are kept only for the flights
