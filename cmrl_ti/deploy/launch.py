@@ -72,11 +72,12 @@ def launch(policy: str, scene: str | Sequence[str], out_dir: str | Path, *, flig
         "hil": [*base, "hil", *scene_args, "--flights", str(flights), "--out", str(out), "--listen", ep["hil"],
                 *(["--mavlink", f"udpin:127.0.0.1:{mav_port}"] if link == "mavlink" else []), *common],
         "shaper": [*base, "shaper", "--listen", ep["shaper"], *connect("shaper"), *common],
-        "mavlink": [*base, "mavlink", "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--listen", ep["mavlink"],
-                    *connect("mavlink"), *common],
         "policy": [*base, "policy", "--policy", policy, "--runtime", runtime, "--listen", ep["policy"],
                    *connect("policy"), *common],
     }
+    if link == "mavlink":
+        specs["mavlink"] = [*base, "mavlink", "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--listen", ep["mavlink"],
+                            *connect("mavlink"), *common]
     specs = {name: specs[name] for name in order}
     procs: dict[str, subprocess.Popen] = {}
     logs = {name: open(out / f"{name}.log", "w") for name in specs}

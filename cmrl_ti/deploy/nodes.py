@@ -349,8 +349,7 @@ def run_record(cfg: Config, out_dir: str | Path, *, vehicle: str = "uav0", durat
                 return
             s = odom_state(o, g, cfg.reward)
             a = np.zeros(4) if c is None else np.array([*c.acc_mps2, c.yaw_rate_radps]) / scale
-            frames.append((g.goal_id, t_ns, adapt_depth_mm(messages.depth_mm_array(frame), cfg.camera),
-                           s[0].numpy(), a.astype(np.float32)))
+            frames.append((g.goal_id, t_ns, frame, s[0].numpy(), a.astype(np.float32)))  # adapted when written
 
     for topic in ("odom", "goal", "cmd"):
         node.subscribe(topic, lambda msg, t, topic=topic: latest.__setitem__(topic, msg))
@@ -366,7 +365,7 @@ def run_record(cfg: Config, out_dir: str | Path, *, vehicle: str = "uav0", durat
             episodes = [frames[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
             del frames[:bounds[-1]]
         for ep in episodes:
-            raw = np.stack([f[2] for f in ep])
+            raw = np.stack([adapt_depth_mm(messages.depth_mm_array(f[2]), cfg.camera) for f in ep])
             writer.add_episode(raw, ca(torch.from_numpy(raw)).numpy(), np.stack([f[3] for f in ep]),
                                np.stack([f[4] for f in ep]), scene_seed=0)
             log(f"record: episode of {len(ep)} frames (goal {ep[0][0]})")

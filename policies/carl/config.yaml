@@ -159,6 +159,9 @@ train:
     eval_every: 25
     checkpoint_every: 10
     select: best
+  final_radius_range_m:
+  - 1.6
+  - 4.0
   eval_seed: 10000
   eval_protocol: validation
 deploy:
