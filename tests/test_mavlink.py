@@ -156,3 +156,77 @@ def test_loopback_flight_over_mavlink_reaches_the_goal(tmp_path):
     assert [r["outcome"] for r in reports] == ["arrive"], (tmp_path / "run" / "mavlink.log").read_text()
     assert reports[0]["mavlink_setpoints"] > 50
     assert reports[0]["mavlink_commands"] == [] and reports[0]["mavlink_mode_requests"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SHIPPED.is_dir(), reason="no shipped policy")
+def test_killing_the_shaper_stops_the_stream_and_the_autopilot_holds(tmp_path, rt):
+    """Real shaper, bridge and policy processes; the simulated autopilot flies in this process. SIGKILL the shaper
+    mid-flight: the bridge stops streaming within its 0.3 s timeout and the vehicle holds its position."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from conftest import make_scene
+
+    from cmrl_ti.deploy import nodes
+    from cmrl_ti.deploy.launch import stop_process
+
+    scene = make_scene([[2.5, 6.0, 0.3]], start=(0.0, 1.0, 3.0), goal=(0.0, 25.0, 3.0), path=24.0)
+    cfg = Config()
+    ep = [f"tcp/127.0.0.1:{free_port()}" for _ in range(4)]
+    mav = f"127.0.0.1:{free_port()}"
+    autopilot = MavlinkAutopilot(f"udpin:{mav}")
+    stop = threading.Event()
+    base = [sys.executable, "-m", "cmrl_ti.cli.main", "deploy"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    procs: dict = {}
+    trace: list = []  # (time, position, setpoints received so far)
+    seen: dict = {}
+
+    def watch() -> None:
+        time.sleep(1.0)
+        procs["shaper"] = subprocess.Popen([*base, "shaper", "--listen", ep[1], "--connect", ep[0]], env=env,
+                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        procs["mavlink"] = subprocess.Popen([*base, "mavlink", "--mavlink", f"udpout:{mav}", "--listen", ep[2],
+                                             "--connect", ep[0], "--connect", ep[1]], env=env,
+                                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        procs["policy"] = subprocess.Popen([*base, "policy", "--policy", str(SHIPPED), "--listen", ep[3],
+                                            *[a for e in ep[:3] for a in ("--connect", e)]], env=env,
+                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not (trace and trace[-1][1][1] > 4.0):
+            time.sleep(0.05)
+        seen["flying"] = bool(trace and trace[-1][1][1] > 4.0)
+        procs["shaper"].send_signal(signal.SIGKILL)
+        seen["killed"] = time.monotonic()
+        time.sleep(6.0)
+        stop.set()
+
+    real_poll = autopilot.poll
+
+    def poll(pos, vel, euler, omega):  # record what the vehicle does, step by step
+        real_poll(pos, vel, euler, omega)
+        trace.append((time.monotonic(), np.array(pos), autopilot.setpoints, float(np.linalg.norm(vel))))
+
+    autopilot.poll = poll
+    thread = threading.Thread(target=watch)
+    thread.start()
+    try:
+        reports = nodes.run_hil(cfg, scene, [((0.0, 1.0, 3.0), (0.0, 25.0, 3.0))], listen=[ep[0]], stop=stop,
+                                log=lambda s: None, autopilot=autopilot, wait_for=("policy", "shaper", "mavlink"))
+    finally:
+        stop.set()
+        thread.join(150)
+        for p in procs.values():
+            stop_process(p)
+        autopilot.close()
+    assert seen.get("flying"), "the vehicle never started flying"
+    after = [row for row in trace if row[0] > seen["killed"] + 1.0]
+    assert after and after[-1][2] == after[0][2], "setpoints kept arriving after the shaper died"
+    settled = [row for row in trace if row[0] > seen["killed"] + 4.5]
+    assert settled and max(r[3] for r in settled) < 0.1  # braked by the autopilot's hold
+    assert np.ptp(np.array([r[1] for r in settled]), axis=0).max() < 0.05  # and holds
+    assert [r["outcome"] for r in reports] == ["aborted"]
+    assert reports[0]["mavlink_commands"] == []

@@ -253,6 +253,9 @@ def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
                     node.publish_bytes("scene", scene_json[scene_index])
                 if autopilot is not None:
                     sp = autopilot.setpoint() if k > settle else None
+                    if sp is None and state.get("streamed"):  # offboard lost: the autopilot brakes and holds
+                        sim.brake_in_place()
+                    state["streamed"] = sp is not None
                 else:
                     with lock:
                         sp = latest["setpoint"]

@@ -54,6 +54,13 @@ class SimVehicle:
                 goal_m=torch.tensor([goal_m], dtype=torch.float32))
         self.hold = np.array(start_m, np.float64)
 
+    def brake_in_place(self) -> None:
+        """Hold where a maximum-deceleration stop from the current velocity ends (what an autopilot's position
+        hold does when the offboard stream is lost), instead of flying back to the last setpoint."""
+        v = self.vel_mps
+        lim = np.asarray(self.cfg.dynamics.accel_limit_mps2, np.float64)
+        self.hold = self.pos_m + v * np.abs(v) / (2.0 * lim)  # per axis: v^2 / 2a along the motion
+
     @property
     def pos_m(self) -> np.ndarray:
         return self.world.pos_w[0].cpu().numpy().astype(np.float64)
