@@ -68,13 +68,13 @@ def run(args: argparse.Namespace) -> int:
         if "/" in spec and not spec.startswith("baseline/"):
             read_manifest(spec)
     scene = Scene.load(args.scene) if args.scene else None
-    spec = None if scene else make_protocol(
-        "quick" if args.protocol == "single-obstacle" else args.protocol, parse_presets(args.envs), args.seed,
-        repetitions=args.repetitions, flights=args.flights)
+    protocol = scene is None and args.protocol != "single-obstacle"  # a named protocol's layouts, cached
+    spec = make_protocol(args.protocol, parse_presets(args.envs), args.seed, repetitions=args.repetitions,
+                         flights=args.flights) if protocol else None
     from cmrl_ti.evaluate.plan_cache import cached_plan, default_cache_dir
 
-    cache = None if args.plan_cache == "off" or scene else output_dir(args.plan_cache or default_cache_dir(),
-                                                                       "--plan-cache")
+    cache = output_dir(args.plan_cache or default_cache_dir(), "--plan-cache") \
+        if protocol and args.plan_cache != "off" else None
     output_dir(args.out)  # every input checked above: nothing is created for a bad one
     console = Console(stderr=True)
     rt = runtime.init(args.device, cpu_threads=args.threads)

@@ -111,11 +111,11 @@ class CompetingLoad:
 
     def __exit__(self, *exc: Any) -> None:
         self._stop.set()
+        if self._thread is not None:  # first, so it cannot start another eval while the last one is killed
+            self._thread.join(10)
         for proc in self.procs:
             proc.kill()
             proc.wait(10)
-        if self._thread is not None:
-            self._thread.join(10)
 
 
 def _echo_node(vehicle: str, listen: str, connect: str) -> None:

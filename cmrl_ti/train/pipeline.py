@@ -167,13 +167,16 @@ class Pipeline:
         if self.ranks.main:
             atomic_write_text(self.run_file, json.dumps(run, indent=2, sort_keys=True, default=float) + "\n")
 
+    def _make_pool(self, cfg: Config):
+        from ..sim.scene import generate_pool
+        from ..sim.scene_batch import pack_scenes
+
+        return pack_scenes(generate_pool(cfg, cfg.scene.pool_size, cfg.seed), self.device)
+
     def pool(self):
         """The training scene pool (nominal preset unless configured otherwise), packed on the device."""
         if self._pool is None:
-            from ..sim.scene import generate_pool
-            from ..sim.scene_batch import pack_scenes
-
-            self._pool = pack_scenes(generate_pool(self.cfg, self.cfg.scene.pool_size, self.cfg.seed), self.device)
+            self._pool = self._make_pool(self.cfg)
         return self._pool
 
     def final_pool(self):
@@ -185,11 +188,8 @@ class Pipeline:
         if self._final_pool is None:
             import dataclasses
 
-            from ..sim.scene import generate_pool
-            from ..sim.scene_batch import pack_scenes
-
-            cfg = dataclasses.replace(self.cfg, scene=dataclasses.replace(self.cfg.scene, radius_range_m=rng))
-            self._final_pool = pack_scenes(generate_pool(cfg, cfg.scene.pool_size, cfg.seed), self.device)
+            self._final_pool = self._make_pool(
+                dataclasses.replace(self.cfg, scene=dataclasses.replace(self.cfg.scene, radius_range_m=rng)))
         return self._final_pool
 
     def eval_plan(self):
