@@ -167,7 +167,7 @@ def run_encoder(args: argparse.Namespace) -> int:
 def run_deploy(args: argparse.Namespace) -> int:
     from cmrl_ti import runtime
     from cmrl_ti.deploy.bench import bench_hil, bench_inference, bench_loopback
-    from cmrl_ti.policy import read_manifest
+    from cmrl_ti.agent.manifest import read_manifest
 
     import tempfile
 

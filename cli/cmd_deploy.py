@@ -115,7 +115,7 @@ def _log(line: str) -> None:
 def run_policy(args: argparse.Namespace) -> int:
     from cmrl_ti import runtime
     from cmrl_ti.deploy.nodes import run_policy as node
-    from cmrl_ti.policy import read_manifest
+    from cmrl_ti.agent.manifest import read_manifest
 
     cfg = build_config(args)
     read_manifest(args.policy)  # fail fast on a bad folder
@@ -202,7 +202,7 @@ def run_replay(args: argparse.Namespace) -> int:
 
     from cmrl_ti import runtime
     from cmrl_ti.deploy.bag import replay_bag
-    from cmrl_ti.policy import read_manifest
+    from cmrl_ti.agent.manifest import read_manifest
 
     cfg = build_config(args)
     read_manifest(args.policy)
@@ -242,7 +242,7 @@ def run_record(args: argparse.Namespace) -> int:
 
 def run_all(args: argparse.Namespace) -> int:
     from cmrl_ti.deploy.launch import launch
-    from cmrl_ti.policy import read_manifest
+    from cmrl_ti.agent.manifest import read_manifest
     from cmrl_ti.sim.scene import Scene
 
     if args.flights < 1:

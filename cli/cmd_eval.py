@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from cmrl_ti import runtime
     from cmrl_ti.evaluate.metrics import summarize
     from cmrl_ti.evaluate.protocol import build_plan, make_protocol, parse_presets, plan_for_scene
-    from cmrl_ti.policy import camera_signature, read_manifest
+    from cmrl_ti.agent.manifest import camera_signature, read_manifest
     from cmrl_ti.sim.scene import Scene
 
     if not args.policy or not args.out:

@@ -1,7 +1,7 @@
 """The dashboard's simulation: N drones flying one policy in one garage, with what the panels show.
 
 :class:`LiveSim` owns a :class:`~cmrl_ti.sim.world.World` with ``drones`` environments in one generated scene
-and steps it with any policy :func:`cmrl_ti.policy.load_policy` accepts (the evaluation code path). A drone
+and steps it with any policy :func:`cmrl_ti.agent.loading.load_policy` accepts (the evaluation code path). A drone
 whose flight ends is counted (success, collision, timeout, other) and restarts from new random endpoints in
 the same scene. It keeps per-drone trails (positions and speeds) and, for one selected drone, histories of
 the action and speed, plus on request the images of the panels: raw depth, CA target, the VAE's
@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from cmrl_ti.config import Config
-from cmrl_ti.policy import load_policy
+from cmrl_ti.agent.loading import load_policy
 from cmrl_ti.sim import dynamics
 from cmrl_ti.sim.scene import Scene, generate_scene
 from cmrl_ti.sim.scene_batch import pack_scenes

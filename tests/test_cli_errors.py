@@ -215,7 +215,9 @@ def test_edited_manifest_camera_is_refused(tmp_path):
     import shutil
 
     from cmrl_ti.config import Config
-    from cmrl_ti.policy import MANIFEST, PolicyError, load_policy
+    from cmrl_ti.agent.base import PolicyError
+    from cmrl_ti.agent.loading import load_policy
+    from cmrl_ti.agent.manifest import MANIFEST
 
     folder = tmp_path / "cmrl"
     shutil.copytree(ROOT / "policies" / "cmrl", folder)

@@ -238,13 +238,13 @@ def test_policy_core_commands_only_with_fresh_inputs_and_stops_at_the_goal():
 
 
 def test_onnx_runtime_matches_torch_policy():
-    from cmrl_ti.deploy.controller import OnnxPolicy
-    from cmrl_ti.policy import load_policy
+    from cmrl_ti.agent.onnx import OnnxPolicy
+    from cmrl_ti.agent.loading import load_policy
 
     if not SHIPPED.is_dir():
         pytest.skip("no shipped policy")
     cfg = Config()
-    torch_pol, onnx_pol = load_policy(str(SHIPPED), cfg), OnnxPolicy(SHIPPED)
+    torch_pol, onnx_pol = load_policy(str(SHIPPED), cfg), OnnxPolicy.from_folder(SHIPPED)
     gen = torch.Generator().manual_seed(0)
     for p in (torch_pol, onnx_pol):
         p.reset(torch.ones(2, dtype=torch.bool))
@@ -351,7 +351,8 @@ def test_record_then_finetune_exports_a_working_policy(tmp_path, rt):
     from cmrl_ti.deploy.launch import free_port
     from cmrl_ti.deploy.nodes import run_record
     from cmrl_ti.deploy.transport import Node
-    from cmrl_ti.policy import load_policy, read_manifest
+    from cmrl_ti.agent.loading import load_policy
+    from cmrl_ti.agent.manifest import read_manifest
     from cmrl_ti.represent.dataset import load_dataset
     from cmrl_ti.train.finetune import finetune
 

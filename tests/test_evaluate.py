@@ -112,7 +112,7 @@ def test_compaction_gives_the_same_flights(rt):
 def test_protocol_is_deterministic_and_policies_fly_identical_scenes(rt, tmp_path):
     from cmrl_ti.evaluate.protocol import build_plan, make_protocol
     from cmrl_ti.evaluate.runner import evaluate
-    from cmrl_ti.policy import write_manifest
+    from cmrl_ti.agent.manifest import write_manifest
 
     cfg = dataclasses.replace(Config(), episode=EpisodeConfig(max_episode_s=15.0))
     spec = make_protocol("quick", ("ultra-small", "extra-large"), seed=3, repetitions=1, flights=3)
@@ -139,7 +139,9 @@ def test_protocol_is_deterministic_and_policies_fly_identical_scenes(rt, tmp_pat
 
 def test_policy_folder_missing_or_for_another_camera_is_refused(rt, tmp_path):
     from cmrl_ti.config import CAMERA_PROFILES
-    from cmrl_ti.policy import PolicyError, load_policy, write_manifest
+    from cmrl_ti.agent.base import PolicyError
+    from cmrl_ti.agent.loading import load_policy
+    from cmrl_ti.agent.manifest import write_manifest
 
     cfg = Config()
     with pytest.raises(PolicyError, match="does not exist"):

@@ -472,7 +472,7 @@ def test_killed_fit_resumes_at_its_next_epoch_and_matches_an_uninterrupted_one(t
 
 def test_actor_hash_covers_its_weights(tmp_path):
     """Zeroing an actor's weights (or editing one value) fails Actor.load itself, not only the manifest."""
-    from cmrl_ti.train.actor import Actor
+    from cmrl_ti.agent.actor import Actor
 
     actor = Actor(20, (8, 8), "relu", 4)
     actor.save(tmp_path / "actor.pt", tmp_path / "actor.json")

@@ -15,7 +15,9 @@ import pytest
 import torch
 
 from cmrl_ti.config_io import load_config
-from cmrl_ti.policy import PolicyError, load_policy, read_manifest
+from cmrl_ti.agent.base import PolicyError
+from cmrl_ti.agent.loading import load_policy
+from cmrl_ti.agent.manifest import read_manifest
 
 TINY = [
     "num_envs=8", "camera.width_px=32", "camera.height_px=32", "scene.pool_size=4", "episode.max_episode_s=5.0",
@@ -202,7 +204,7 @@ def test_same_seed_reproduces_the_same_training(rt, tmp_path):
 
 
 def test_actor_copy_matches_rsl_rl_deterministic_output(rt, tmp_path):
-    from cmrl_ti.train.actor import Actor
+    from cmrl_ti.agent.actor import Actor
 
     trainer = _trainer(rt, tmp_path, tiny_cfg(), iterations=1)
     trainer.run()  # the normaliser has statistics now
@@ -219,7 +221,7 @@ def test_actor_copy_matches_rsl_rl_deterministic_output(rt, tmp_path):
 @pytest.mark.parametrize("memory", [True, False])
 def test_onnx_equals_torch_on_recorded_inputs(rt, tmp_path, memory):
     from cmrl_ti.represent.encoder import FrozenEncoder
-    from cmrl_ti.train.actor import Actor
+    from cmrl_ti.agent.actor import Actor
     from cmrl_ti.train.export import export_onnx, record_inputs, verify_onnx
 
     cfg = tiny_cfg()

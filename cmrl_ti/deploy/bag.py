@@ -180,7 +180,7 @@ def import_bag(path: str | Path, out_dir: str | Path, cfg, *, depth_topic: str, 
     """
     import torch
 
-    from ..policy import camera_signature
+    from ..agent.manifest import camera_signature
     from ..represent.collision_aware import CollisionAwareProcessor
     from ..represent.dataset import DatasetWriter
     from .controller import odom_state

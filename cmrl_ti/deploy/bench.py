@@ -34,8 +34,8 @@ def _stats(ms: list[float]) -> dict[str, float]:
 def bench_inference(policy_dir: str, cfg: Config, frames: int = 500, warmup: int = 20,
                     paced_frames: int = 100) -> dict[str, Any]:
     """Per-frame inference time (ms) of the torch and onnxruntime paths on one thread (and onnx at 10 Hz)."""
-    from ..policy import load_policy
-    from .controller import OnnxPolicy
+    from ..agent.loading import load_policy
+    from ..agent.onnx import OnnxPolicy
 
     before = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -45,7 +45,7 @@ def bench_inference(policy_dir: str, cfg: Config, frames: int = 500, warmup: int
         depth = torch.rand(frames + warmup, 1, h, w, generator=gen) * cfg.camera.max_range_m
         state = torch.randn(frames + warmup, 1, 14, generator=gen)
         out: dict[str, Any] = {"threads": 1, "frames": frames}
-        for name, pol in (("torch", load_policy(policy_dir, cfg)), ("onnx", OnnxPolicy(policy_dir, threads=1))):
+        for name, pol in (("torch", load_policy(policy_dir, cfg)), ("onnx", OnnxPolicy.from_folder(policy_dir, threads=1))):
             pol.reset(torch.ones(1, dtype=torch.bool))
             times = []
             for i in range(frames + warmup):
@@ -55,7 +55,7 @@ def bench_inference(policy_dir: str, cfg: Config, frames: int = 500, warmup: int
                     times.append(1e3 * (time.perf_counter() - t0))
             out[name] = _stats(times)
         if paced_frames > 0:
-            pol = OnnxPolicy(policy_dir, threads=1)
+            pol = OnnxPolicy.from_folder(policy_dir, threads=1)
             times = []
             for i in range(paced_frames):
                 time.sleep(0.1)
@@ -203,7 +203,7 @@ def bench_hil(policy_dir: str, cfg: Config, out_dir, scenes: int = 20, seed: int
     from pathlib import Path
 
     from ..evaluate.flights import fly
-    from ..policy import load_policy
+    from ..agent.loading import load_policy
     from ..sim.scene import derive_seed, generate_scene
     from ..sim.scene_batch import pack_scenes
     from ..sim.world import World

@@ -9,15 +9,13 @@
 - it does not command when it has no goal, when the depth or odometry is stale, or once the vehicle is within
   the arrival radius of the goal (then the shaper's watchdog brakes and holds), and says why in ``reason``.
 
-The policy is any :class:`cmrl_ti.policy.Policy`: the torch encoder + actor that evaluation flies, or
-:class:`OnnxPolicy` over the exported ``policy.onnx`` (onnxruntime, one thread by default).
+The policy is any :class:`cmrl_ti.agent.base.Policy`: the torch encoder + actor that evaluation flies, or
+:class:`~cmrl_ti.agent.onnx.OnnxPolicy` over the exported ``policy.onnx`` (onnxruntime, one thread by default).
 """
 
 from __future__ import annotations
 
 import time
-from pathlib import Path
-
 import numpy as np
 import torch
 
@@ -35,64 +33,17 @@ def odom_state(odom: messages.Odometry, goal: messages.Goal, reward) -> torch.Te
     return state_vector(t(odom.pos_m), t(odom.vel_mps), t(odom.euler_rad), t(odom.omega_radps), t(goal.pos_m), reward)
 
 
-class OnnxPolicy:
-    """``policy.onnx`` of a policy folder as a batched policy (LSTM state carried between calls)."""
-
-    def __init__(self, folder: str | Path, threads: int = 1) -> None:
-        import onnxruntime as ort
-
-        from ..policy import read_manifest
-
-        manifest = read_manifest(folder)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        # No busy-waiting worker threads: on a loaded companion computer a spinning pool steals the cores the
-        # camera driver and the estimator need, and a 10 Hz node gains nothing from it.
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
-        path = Path(folder) / manifest["params"].get("onnx", "policy.onnx")
-        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        names = [i.name for i in self.session.get_inputs()]
-        self.recurrent = "h" in names
-        self.hidden_dim = self.session.get_inputs()[names.index("h")].shape[2] if self.recurrent else 0
-        self.name = str(folder)
-        self._hc: list[np.ndarray] | None = None
-
-    def reset(self, mask: torch.Tensor) -> None:
-        if self._hc is not None:
-            keep = (~mask.cpu().numpy()).astype(np.float32)[None, :, None]
-            self._hc = [x * keep for x in self._hc] if len(keep[0]) == self._hc[0].shape[1] else None
-
-    def select(self, env_ids: torch.Tensor) -> None:
-        if self._hc is not None:
-            ids = env_ids.cpu().numpy()
-            self._hc = [x[:, ids] for x in self._hc]
-
-    def __call__(self, depth_m: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        n = depth_m.shape[0]
-        feeds = {"depth_m": depth_m.detach().cpu().numpy().astype(np.float32),
-                 "state": state.detach().cpu().numpy().astype(np.float32)}
-        if self.recurrent:
-            if self._hc is None or self._hc[0].shape[1] != n:
-                self._hc = [np.zeros((1, n, self.hidden_dim), np.float32) for _ in range(2)]
-            feeds.update(h=self._hc[0], c=self._hc[1])
-        out = self.session.run(None, feeds)
-        if self.recurrent:
-            self._hc = [out[1], out[2]]
-        return torch.from_numpy(out[0])
-
-
 def load_controller(spec: str, cfg: Config, runtime: str = "torch", threads: int = 1):
     """The policy ``spec`` for the node: ``torch`` (evaluation's code path) or ``onnx`` (onnxruntime)."""
-    from ..policy import check_camera, load_policy, read_manifest
+    from ..agent.loading import load_policy
+    from ..agent.manifest import check_camera, read_manifest
+    from ..agent.onnx import OnnxPolicy
 
     if runtime == "torch":
         return load_policy(spec, cfg)
     if runtime == "onnx":
         check_camera(read_manifest(spec), cfg.camera, spec)
-        return OnnxPolicy(spec, threads)
+        return OnnxPolicy.from_folder(spec, threads)
     raise ValueError(f"runtime must be torch or onnx, got {runtime!r}")
 
 

@@ -329,7 +329,7 @@ def run_record(cfg: Config, out_dir: str | Path, *, vehicle: str = "uav0", durat
     """
     import torch
 
-    from ..policy import camera_signature
+    from ..agent.manifest import camera_signature
     from ..represent.collision_aware import CollisionAwareProcessor
     from ..represent.dataset import DatasetWriter
     from .controller import odom_state

@@ -70,7 +70,7 @@ def fly(world: World, policy: Callable[[torch.Tensor, torch.Tensor], torch.Tenso
     Args:
         world: The batched world; its configuration gives the time limit. It is reset here.
         policy: ``policy(depth_m (N, H, W), state (N, 14)) -> actions (N, 4)``, optionally with ``reset(mask)``
-            and ``select(env_ids)`` (see :class:`cmrl_ti.policy.Policy`).
+            and ``select(env_ids)`` (see :class:`cmrl_ti.agent.base.Policy`).
         scene_ids: Pool index per env (random when None). Shape: (N,).
         start_m, goal_m: Explicit endpoints per env, shape (N, 3) (random or the scenes' own when None).
         max_steps: Time limit in control steps (default: the configuration's episode limit).

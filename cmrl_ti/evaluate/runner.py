@@ -9,7 +9,8 @@ import numpy as np
 import torch
 
 from ..config import Config
-from ..policy import Policy, load_policy
+from ..agent.base import Policy
+from ..agent.loading import load_policy
 from ..sim.scene_batch import pack_scenes
 from ..sim.world import World
 from .flights import fly
@@ -34,7 +35,7 @@ def evaluate(policies: Sequence[str | tuple[str, Policy]], plan: FlightPlan, cfg
     """Fly every flight of ``plan`` with every policy.
 
     Args:
-        policies: Policy names or folders (see :func:`cmrl_ti.policy.load_policy`), or ``(name, policy)``
+        policies: Policy names or folders (see :func:`cmrl_ti.agent.loading.load_policy`), or ``(name, policy)``
             pairs of already built policies (a policy being trained); all are loaded (and so validated) before
             anything flies.
         plan: The flights.

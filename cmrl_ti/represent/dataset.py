@@ -46,7 +46,7 @@ def to_m(depth_mm: np.ndarray) -> np.ndarray:
 
 
 def _sha256(path: Path) -> str:
-    from ..policy import sha256_file
+    from ..fileio import sha256_file
 
     return sha256_file(path)
 
@@ -213,7 +213,7 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
 
     Args:
         world: A :class:`cmrl_ti.sim.world.World` (its episodes restart as they end).
-        policy: Depth + state -> actions (see :class:`cmrl_ti.policy.Policy`).
+        policy: Depth + state -> actions (see :class:`cmrl_ti.agent.base.Policy`).
         ca: Collision-aware processor, ``ca(depth_m (N, H, W)) -> (N, H, W)``.
         episodes: Episodes to record.
         writer: Destination.

@@ -32,10 +32,10 @@ from typing import Any
 import torch
 
 from ..config import CameraConfig
-from ..fileio import atomic_write_text
+from ..fileio import atomic_save, atomic_write_text, sha256_file
 from .checkpoint import content_hash
 from .memory import Memory, State, load_memory
-from .vae import VAE, atomic_save, load_vae, normalize_depth
+from .vae import VAE, load_vae, normalize_depth
 
 ENCODER_FORMAT = "cmrl-encoder/1"
 WEIGHTS_FILE = "encoder.pt"
@@ -104,7 +104,6 @@ class FrozenEncoder:
     def from_checkpoints(cls, vae_path: str | Path, memory_path: str | Path | None = None, *, variant: str,
                          device: torch.device | str = "cpu") -> FrozenEncoder:
         """Assemble an encoder from ``train_vae`` / ``train_memory`` outputs (``vae.pt``, ``memory.pt``)."""
-        from ..policy import sha256_file  # here, not at the top: policy.py will import this module
 
         if variant not in VARIANTS or variant == "random":
             raise ValueError(f"variant must be one of vanilla, carl, merl, cmrl, got {variant!r}")

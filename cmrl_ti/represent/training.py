@@ -32,12 +32,11 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch.utils.tensorboard import SummaryWriter
 
 from ..config import MemoryConfig, VAEConfig
-from ..fileio import load_checkpoint
+from ..fileio import atomic_save, load_checkpoint, sha256_file
 from ..config_io import to_dict
-from ..policy import sha256_file
 from .checkpoint import with_hash
 from .memory import MEMORY_FORMAT, Memory, load_memory, memory_loss
-from .vae import VAE, VAE_FORMAT, atomic_save, load_vae, normalize_depth, vae_loss
+from .vae import VAE, VAE_FORMAT, load_vae, normalize_depth, vae_loss
 
 __all__ = ["cut_episode_chunks", "cut_windows", "EpisodeChunks", "load_memory", "load_vae", "split_by_episode",
            "train_memory", "train_vae", "Windows"]

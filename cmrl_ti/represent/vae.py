@@ -26,7 +26,7 @@ checks that the decoder's output shape equals the input shape.
 
 :func:`vae_loss` is the release's objective: summed squared error per image + ``lambda_kl`` * KL.
 :func:`normalize_depth` is the one depth preprocessing of training and inference; :func:`load_vae` rebuilds a
-``vae.pt`` checkpoint and :func:`atomic_save` writes checkpoints.
+``vae.pt`` checkpoint (written with :func:`cmrl_ti.fileio.atomic_save`).
 """
 
 from __future__ import annotations
@@ -38,7 +38,6 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..fileio import atomic_write
 from .checkpoint import read_checkpoint
 
 VAE_FORMAT = "cmrl-vae/1"
@@ -211,11 +210,6 @@ def vae_loss(x_hat: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar
     recon = (x_hat - target).pow(2).reshape(b, -1).sum(1).mean()
     kl = (-0.5 * (1.0 + logvar - mu.pow(2) - logvar.exp()).sum(1)).mean()
     return recon + lambda_kl * kl, recon, kl
-
-
-def atomic_save(obj: Any, path: str | Path) -> None:
-    """``torch.save`` atomically (see :mod:`cmrl_ti.fileio`): never a half-written checkpoint."""
-    atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def load_vae(path: str | Path, device: torch.device | str = "cpu") -> tuple[VAE, dict[str, Any]]:

@@ -1,4 +1,4 @@
-"""Export a trained variant to a policy folder, and the ``actor`` folder kind that loads it.
+"""Export a trained variant to a policy folder (``cmrl_ti.agent`` reads it).
 
 A policy folder (``policies/<variant>/``) holds what evaluation, the dashboard and deployment need, nothing else:
 
@@ -8,11 +8,9 @@ A policy folder (``policies/<variant>/``) holds what evaluation, the dashboard a
 - ``config.yaml``: the full configuration of the run; ``curve.csv``: the training curve;
 - ``manifest.json``: sha256 of every file, variant, profile, git revision (of the run and of each stage), seed,
   the wall-clock time of every stage, the machine, the final evaluation and the ONNX check
-  (``cmrl_ti/policy.py`` verifies it on load).
+  (``cmrl_ti/agent/manifest.py`` verifies it on load).
 
-ONNX graph (batch dimension ``B`` dynamic): inputs ``depth_m`` (B, H, W) metres, ``state`` (B, 14) and, for the
-memory variants, ``h`` and ``c`` (1, B, hidden) (zeros at an episode start); outputs ``action`` (B, 4) in
-[-1, 1] and ``h_out``, ``c_out``. The export replays recorded inputs of a real flight through torch and
+The ONNX graph is :class:`cmrl_ti.agent.onnx.ControllerGraph`. The export replays recorded inputs of a real flight through torch and
 onnxruntime, carrying the LSTM state, and refuses to write a folder whose outputs differ by more than 1e-4.
 """
 
@@ -29,39 +27,16 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
 
+from ..agent.actor import Actor, ActorPolicy
+from ..agent.manifest import write_manifest
+from ..agent.onnx import ONNX_FILE, ControllerGraph, OnnxPolicy
 from ..config import Config
 from ..config_io import save_yaml
-from ..policy import write_manifest
 from ..represent.encoder import FrozenEncoder
-from ..represent.vae import normalize_depth
-from ..task.vec_env import assemble_observation
-from .actor import Actor, ActorPolicy
-
-ONNX_FILE = "policy.onnx"
 ONNX_TOLERANCE = 1e-4
 FILES = ("encoder/encoder.pt", "encoder/encoder.json", "actor.pt", "actor.json", ONNX_FILE, "config.yaml",
          "curve.csv")
-
-
-class OnnxPolicy(nn.Module):
-    """The whole controller as one graph with explicit LSTM state (see the module docstring)."""
-
-    def __init__(self, encoder: FrozenEncoder, actor: Actor) -> None:
-        super().__init__()
-        self.vae, self.memory, self.actor = encoder.vae, encoder.memory, actor
-        self.max_range_m = encoder.max_range_m
-
-    def forward(self, depth_m: torch.Tensor, state: torch.Tensor, *hc: torch.Tensor):
-        x = normalize_depth(depth_m, self.max_range_m).unsqueeze(1)
-        feats = self.vae.encode_mu(x)
-        out: tuple[torch.Tensor, ...] = ()
-        if self.memory is not None:
-            feats, (h, c) = self.memory.step(feats, (hc[0], hc[1]))
-            out = (h, c)
-        action = self.actor(assemble_observation(state, feats)).clamp(-1.0, 1.0)
-        return (action, *out)
 
 
 def git_revision() -> str | None:
@@ -120,28 +95,24 @@ def record_inputs(cfg: Config, encoder: FrozenEncoder, actor: Actor, steps: int 
 def verify_onnx(path: str | Path, encoder: FrozenEncoder, actor: Actor, depth: np.ndarray,
                 state: np.ndarray) -> float:
     """Max |torch - onnxruntime| over actions and LSTM states of a recorded sequence (state carried)."""
-    import onnxruntime as ort
-
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    model = OnnxPolicy(encoder, actor).cpu().eval()
+    runner = OnnxPolicy(path)
+    model = ControllerGraph(encoder, actor).cpu().eval()
     b = depth.shape[1]
-    hc = [] if encoder.memory is None else [np.zeros((1, b, encoder.memory.hidden_dim), np.float32)] * 2
+    hc = [] if encoder.memory is None else [torch.zeros(1, b, encoder.memory.hidden_dim)] * 2
     worst = 0.0
     for t in range(depth.shape[0]):
-        feeds = {"depth_m": depth[t], "state": state[t]}
-        if hc:
-            feeds.update(h=hc[0], c=hc[1])
-        ref = model(*(torch.from_numpy(v) for v in (depth[t], state[t], *hc)))
-        got = sess.run(None, feeds)
+        with torch.no_grad():
+            ref = model(torch.from_numpy(depth[t]), torch.from_numpy(state[t]), *hc)
+        got = runner.run(depth[t], state[t])
         for r, g in zip(ref, got):
-            worst = max(worst, float(np.abs(r.detach().numpy() - g).max()))
-        hc = [g for g in got[1:]]
+            worst = max(worst, float(np.abs(r.numpy() - g).max()))
+        hc = [torch.from_numpy(g) for g in got[1:]]
     return worst
 
 
 def export_onnx(path: str | Path, encoder: FrozenEncoder, actor: Actor) -> None:
     """Write the controller graph (dynamic batch) to ``path``."""
-    model = OnnxPolicy(encoder, actor).cpu().eval()
+    model = ControllerGraph(encoder, actor).cpu().eval()
     h, w = encoder.height_px, encoder.width_px
     args: tuple[torch.Tensor, ...] = (torch.full((2, h, w), 5.0), torch.zeros(2, 14))
     names_in, names_out = ["depth_m", "state"], ["action"]
@@ -200,12 +171,3 @@ def export_policy(out_dir: str | Path, encoder: FrozenEncoder, actor: Actor, cfg
         raise
     return report
 
-
-def load_actor_policy(cfg: Config, device: torch.device | str, params: dict[str, Any],
-                      folder: str | Path) -> ActorPolicy:
-    """The ``actor`` folder kind: encoder + actor from a (verified) policy folder."""
-    folder = Path(folder)
-    enc = FrozenEncoder.load(folder / params.get("encoder", "encoder"), camera=cfg.camera, device=device)
-    actor = Actor.load(folder / params.get("actor", "actor.pt"), folder / params.get("actor_config", "actor.json"),
-                       device)
-    return ActorPolicy(enc, actor, name=str(folder))

@@ -17,9 +17,9 @@ from typing import Any
 import torch
 
 from ..config import Config
-from ..policy import check_camera, read_manifest
+from ..agent.manifest import check_camera, read_manifest
 from ..represent.encoder import FrozenEncoder
-from .actor import Actor
+from ..agent.actor import Actor
 from .export import export_policy
 
 

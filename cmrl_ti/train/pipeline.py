@@ -39,7 +39,7 @@ from ..config_io import save_yaml, to_dict
 from ..fileio import atomic_write_text
 from ..represent.encoder import VARIANTS, FrozenEncoder
 from . import distributed
-from .actor import Actor, ActorPolicy
+from ..agent.actor import Actor, ActorPolicy
 
 STAGES = ("initial", "collect", "represent", "final", "export")
 TRAINED_VARIANTS = ("vanilla", "carl", "merl", "cmrl")
@@ -284,7 +284,7 @@ class Pipeline:
         return _on_main(self._collect, redo)
 
     def _collect(self, redo: bool) -> dict[str, Any]:
-        from ..policy import camera_signature
+        from ..agent.manifest import camera_signature
         from ..represent.collision_aware import CollisionAwareProcessor
         from ..represent.dataset import DatasetWriter, collect
         from ..sim.world import World

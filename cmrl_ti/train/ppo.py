@@ -29,12 +29,11 @@ import numpy as np
 import torch
 
 from ..config import Config
-from ..fileio import load_checkpoint
+from ..fileio import atomic_save, load_checkpoint
 from ..represent.encoder import FrozenEncoder
-from ..represent.vae import atomic_save
 from ..sim.scene_batch import SceneBatch
 from ..task.vec_env import CmrlVecEnv
-from .actor import Actor, ActorPolicy
+from ..agent.actor import Actor, ActorPolicy
 from .curves import CURVE, write_curve
 from .settings import PolicyStageConfig
 

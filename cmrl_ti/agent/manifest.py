@@ -1,4 +1,4 @@
-"""Policies as evaluation, the dashboard and deployment see them: depth + state in, actions out.
+"""A policy folder's ``manifest.json``: what it holds, and the checks made before a folder is flown.
 
 A policy is named either by a built-in name (``baseline/reactive``) or by a folder (``policies/cmrl``) holding
 ``manifest.json``::
@@ -6,80 +6,24 @@ A policy is named either by a built-in name (``baseline/reactive``) or by a fold
     {"format": "cmrl-policy/1", "name": "cmrl", "kind": "...", "camera": {profile, width_px, height_px,
      hfov_deg, max_range_m}, "files": {"relative/path": "<sha256>"}, "params": {...}, ...}
 
-Loading verifies every listed file's sha256 and refuses a folder whose camera does not match the run's camera
-(a policy sees the world through the resolution, FOV and range it was trained with). ``kind`` selects how
-the folder becomes a controller; the learned kinds register here as they ship.
+Reading verifies every listed file's sha256; the camera checks refuse a folder whose camera does not match the
+run's camera (a policy sees the world through the resolution, FOV and range it was trained with) or disagrees
+with what its own hashed files record.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any
 
-import torch
-
-from .config import CameraConfig, Config
-from .fileio import atomic_write_text
+from ..config import CameraConfig
+from ..fileio import atomic_write_text, sha256_file
+from .base import BUILTIN, PolicyError
 
 POLICY_FORMAT = "cmrl-policy/1"
 MANIFEST = "manifest.json"
 CAMERA_KEYS = ("width_px", "height_px", "hfov_deg", "max_range_m")
-
-
-class PolicyError(ValueError):
-    """A policy name or folder cannot be used (missing, tampered, wrong camera, unknown kind)."""
-
-
-class Policy(Protocol):
-    """Batched controller: ``policy(depth_m (N, H, W), state (N, 14)) -> actions (N, 4)`` in [-1, 1]."""
-
-    name: str
-
-    def reset(self, mask: torch.Tensor) -> None:
-        """Forget the per-environment memory where ``mask`` (N,) is True (episode start)."""
-
-    def select(self, env_ids: torch.Tensor) -> None:
-        """Keep only the per-environment state of ``env_ids`` (the batch shrank to those, in that order)."""
-
-    def __call__(self, depth_m: torch.Tensor, state: torch.Tensor) -> torch.Tensor: ...
-
-
-def _reactive(cfg: Config, device: torch.device, params: dict[str, Any], folder: Path | None = None) -> Policy:
-    from .baselines.reactive import ReactiveController
-
-    return ReactiveController(cfg, **params)
-
-
-def _actor(cfg: Config, device: torch.device, params: dict[str, Any], folder: Path | None = None) -> Policy:
-    from .train.export import load_actor_policy
-
-    return load_actor_policy(cfg, device, params, folder)
-
-
-Factory = Callable[[Config, torch.device, dict[str, Any], "Path | None"], Policy]
-
-BUILTIN: dict[str, Factory] = {
-    "baseline/reactive": _reactive,
-}
-"""Policies that need no folder."""
-
-KINDS: dict[str, Factory] = {
-    "reactive": _reactive,
-    "actor": _actor,
-}
-"""Folder kinds: ``manifest["kind"]`` -> factory(cfg, device, params, folder). ``actor`` is a trained
-encoder + actor (``train/export.py``)."""
-
-
-def sha256_file(path: str | Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def camera_signature(camera: CameraConfig) -> dict[str, Any]:
@@ -163,25 +107,3 @@ def check_camera(manifest: dict[str, Any], camera: CameraConfig, where: str) -> 
             f"{want.get('max_range_m')} m); this run uses {have['profile']!r} "
             f"({have['width_px']}x{have['height_px']}, {have['hfov_deg']} deg, {have['max_range_m']} m): "
             f"pass --profile {want.get('profile')}")
-
-
-def load_policy(spec: str, cfg: Config, device: torch.device | str = "cpu") -> Policy:
-    """Build the policy named ``spec`` (built-in name or folder) for the camera and limits of ``cfg``."""
-    device = torch.device(device)
-    if spec in BUILTIN:
-        policy = BUILTIN[spec](cfg, device, {}, None)
-        policy.name = spec
-        return policy
-    manifest = read_manifest(spec)
-    check_camera_record(spec, manifest)
-    check_camera(manifest, cfg.camera, spec)
-    kind = manifest["kind"]
-    if kind not in KINDS:
-        raise PolicyError(f"policy {spec}: kind {kind!r} is not supported by this version "
-                          f"(supported: {', '.join(KINDS)})")
-    try:
-        policy = KINDS[kind](cfg, device, dict(manifest.get("params", {})), Path(spec))
-    except (ValueError, OSError, KeyError) as exc:
-        raise PolicyError(f"policy {spec} cannot be loaded: {exc}") from None
-    policy.name = spec
-    return policy

@@ -3,9 +3,9 @@
 :class:`Actor` is the deterministic part of rsl-rl's actor (observation normaliser + MLP, the Gaussian's mean)
 in a plain module with no rsl-rl dependency at inference. :class:`ActorPolicy` joins a
 :class:`~cmrl_ti.represent.encoder.FrozenEncoder` and an :class:`Actor` into the batched
-:class:`~cmrl_ti.policy.Policy` interface; its observation is built by
+:class:`~cmrl_ti.agent.base.Policy` interface; its observation is built by
 :func:`cmrl_ti.task.vec_env.assemble_observation`, the function the training environment uses, so the two
-never drift apart.
+never drift apart. :func:`load_actor_policy` is the ``actor`` folder kind.
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..fileio import atomic_write_text
+from ..config import Config
+from ..fileio import atomic_save, atomic_write_text
 from ..represent.checkpoint import content_hash
 from ..represent.encoder import FrozenEncoder
-from ..represent.vae import atomic_save
 from ..task.navigation import OBS_DIM
 from ..task.vec_env import assemble_observation
 
@@ -105,7 +105,7 @@ class Actor(nn.Module):
 
 
 class ActorPolicy:
-    """Encoder + actor as a batched :class:`~cmrl_ti.policy.Policy` (actions clipped to [-1, 1]).
+    """Encoder + actor as a batched :class:`~cmrl_ti.agent.base.Policy` (actions clipped to [-1, 1]).
 
     Args:
         encoder: Frozen encoder; its per-environment state belongs to this policy (do not share it with a
@@ -138,3 +138,13 @@ class ActorPolicy:
         with torch.inference_mode():
             obs = assemble_observation(state.to(feats.device), feats)
             return self.actor(obs).clamp(-1.0, 1.0)
+
+
+def load_actor_policy(cfg: Config, device: torch.device | str, params: dict[str, Any],
+                      folder: str | Path) -> ActorPolicy:
+    """The ``actor`` folder kind: encoder + actor from a (verified) policy folder."""
+    folder = Path(folder)
+    enc = FrozenEncoder.load(folder / params.get("encoder", "encoder"), camera=cfg.camera, device=device)
+    actor = Actor.load(folder / params.get("actor", "actor.pt"), folder / params.get("actor_config", "actor.json"),
+                       device)
+    return ActorPolicy(enc, actor, name=str(folder))
