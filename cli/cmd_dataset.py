@@ -47,7 +47,7 @@ def run_collect(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
     from cmrl_ti import runtime
-    from cmrl_ti.config_io import to_dict
+    from cmrl_ti.config.io import to_dict
     from cmrl_ti.agent.loading import load_policy
     from cmrl_ti.agent.manifest import camera_signature
     from cmrl_ti.represent.dataset import DatasetWriter, collect

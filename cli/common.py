@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from cmrl_ti.config import Config
-from cmrl_ti.config_io import load_config
+from cmrl_ti.config.io import load_config
 
 
 class CommandError(RuntimeError):

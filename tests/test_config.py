@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from cmrl_ti.config import CAMERA_PROFILES, SCENE_PRESETS, Config, ConfigError, ScenePreset
-from cmrl_ti.config_io import from_dict, load_config, save_yaml, to_dict
+from cmrl_ti.config.io import from_dict, load_config, save_yaml, to_dict
 
 
 def test_defaults_match_the_paper_and_release():

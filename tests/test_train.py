@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from cmrl_ti.config_io import load_config
+from cmrl_ti.config.io import load_config
 from cmrl_ti.agent.base import PolicyError
 from cmrl_ti.agent.loading import load_policy
 from cmrl_ti.agent.manifest import read_manifest
@@ -167,7 +167,7 @@ def _trainer(rt, out, cfg, iterations=4, plan=None):
     from cmrl_ti.sim.scene import generate_pool
     from cmrl_ti.sim.scene_batch import pack_scenes
     from cmrl_ti.train.ppo import PPOTrainer
-    from cmrl_ti.train.settings import PolicyStageConfig
+    from cmrl_ti.config.train import PolicyStageConfig
 
     pool = pack_scenes(generate_pool(cfg, 2, 0))
     enc = FrozenEncoder.random(32, 32, 10.0, seed=1, latent_dim=8, hidden_dim=16)

@@ -83,6 +83,6 @@ class ReactiveController:
         a_left = 1.5 * (speed * torch.sin(heading) - v_left)
         a_up = 1.0 * state[:, 1] - 1.2 * v_w[:, 2]
         yaw_rate = 1.5 * heading
-        lim = d.accel_limit_mps2
-        act = torch.stack([a_fwd / lim[0], a_left / lim[1], a_up / lim[2], yaw_rate / d.yaw_rate_limit_radps], -1)
+        scale = d.action_scale
+        act = torch.stack([a_fwd / scale[0], a_left / scale[1], a_up / scale[2], yaw_rate / scale[3]], -1)
         return act.clamp(-1.0, 1.0)

@@ -52,8 +52,7 @@ class PolicyCore:
 
     def __init__(self, policy, cfg: Config) -> None:
         self.policy, self.cfg = policy, cfg
-        lim = cfg.dynamics.accel_limit_mps2
-        self.scale = np.array([lim[0], lim[1], lim[2], cfg.dynamics.yaw_rate_limit_radps])
+        self.scale = np.array(cfg.dynamics.action_scale)
         self.goal: messages.Goal | None = None
         self.odom: messages.Odometry | None = None
         self.odom_ns = 0

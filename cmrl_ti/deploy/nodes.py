@@ -342,8 +342,7 @@ def run_record(cfg: Config, out_dir: str | Path, *, vehicle: str = "uav0", durat
     lock = threading.Lock()
     latest: dict[str, Any] = {"odom": None, "goal": None, "cmd": None}
     frames: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]] = []
-    lim = cfg.dynamics.accel_limit_mps2
-    scale = np.array([lim[0], lim[1], lim[2], cfg.dynamics.yaw_rate_limit_radps])
+    scale = np.array(cfg.dynamics.action_scale)
 
     def on_depth(frame: messages.DepthFrame, t_ns: int) -> None:
         with lock:

@@ -43,8 +43,7 @@ class SimVehicle:
         self.cfg = hil_config(cfg)
         scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
         self.world = World(self.cfg, pack_scenes(scenes, device), num_envs=1, device=device)
-        lim = cfg.dynamics.accel_limit_mps2
-        self.scale = np.array([lim[0], lim[1], lim[2], cfg.dynamics.yaw_rate_limit_radps])
+        self.scale = np.array(cfg.dynamics.action_scale)
         self.hold: np.ndarray | None = None
 
     def reset(self, start_m, goal_m, scene_index: int = 0) -> None:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import Config
-from ..config_io import to_dict
+from ..config.io import to_dict
 from ..fileio import atomic_write
 from .protocol import FlightPlan, ProtocolSpec, _plan
 

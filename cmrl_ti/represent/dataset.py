@@ -172,7 +172,7 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> DepthDataset:
 
 
 EPISODE_KINDS = ("plain", "noisy", "yaw", "wall")
-"""Kinds of recorded episodes (see ``train/settings.py:CoverageConfig``)."""
+"""Kinds of recorded episodes (see ``config/train.py:CoverageConfig``)."""
 
 
 def episode_kinds(episodes: int, coverage, seed: int = 0) -> list[str]:

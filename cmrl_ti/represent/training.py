@@ -33,7 +33,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 from ..config import MemoryConfig, VAEConfig
 from ..fileio import atomic_save, load_checkpoint, sha256_file
-from ..config_io import to_dict
+from ..config.io import to_dict
 from .checkpoint import with_hash
 from .memory import MEMORY_FORMAT, Memory, load_memory, memory_loss
 from .vae import VAE, VAE_FORMAT, load_vae, normalize_depth, vae_loss

@@ -62,8 +62,7 @@ class World:
         self._cmd = torch.zeros((n, 4), **f32)
         self._traj = torch.zeros((n, cfg.dynamics.substeps + 1, 10), **f32)
         self.renderer = DepthRenderer(cfg.camera, n, self.device)
-        lim = cfg.dynamics.accel_limit_mps2
-        self._action_scale = torch.tensor([lim[0], lim[1], lim[2], cfg.dynamics.yaw_rate_limit_radps], **f32)
+        self._action_scale = torch.tensor(cfg.dynamics.action_scale, **f32)
 
     # ------------------------------------------------------------------------------------------------------------------
     def reset(self, env_ids: torch.Tensor | None = None, scene_ids: torch.Tensor | None = None, *,

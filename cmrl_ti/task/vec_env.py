@@ -21,7 +21,7 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from ..config import Config
-from ..config_io import to_dict
+from ..config.io import to_dict
 from ..sim import dynamics
 from ..sim.scene_batch import SceneBatch
 from ..sim.world import World

@@ -32,7 +32,7 @@ from ..agent.actor import Actor, ActorPolicy
 from ..agent.manifest import write_manifest
 from ..agent.onnx import ONNX_FILE, ControllerGraph, OnnxPolicy
 from ..config import Config
-from ..config_io import save_yaml
+from ..config.io import save_yaml
 from ..represent.encoder import FrozenEncoder
 ONNX_TOLERANCE = 1e-4
 FILES = ("encoder/encoder.pt", "encoder/encoder.json", "actor.pt", "actor.json", ONNX_FILE, "config.yaml",

@@ -35,7 +35,7 @@ from typing import Any
 import torch
 
 from ..config import Config
-from ..config_io import save_yaml, to_dict
+from ..config.io import save_yaml, to_dict
 from ..fileio import atomic_write_text
 from ..represent.encoder import VARIANTS, FrozenEncoder
 from . import distributed

@@ -35,7 +35,7 @@ from ..sim.scene_batch import SceneBatch
 from ..task.vec_env import CmrlVecEnv
 from ..agent.actor import Actor, ActorPolicy
 from .curves import CURVE, write_curve
-from .settings import PolicyStageConfig
+from ..config.train import PolicyStageConfig
 
 CHECKPOINT = "checkpoint.pt"
 BEST_DIR = "best"

@@ -3,7 +3,7 @@
 :func:`to_dict` / :func:`from_dict` convert a config dataclass to and from a nested dict (YAML on disk through
 :func:`save_yaml` / :func:`load_yaml`), and :func:`apply_overrides` applies ``section.field=value`` strings from
 the command line. Unknown keys, wrong types and values rejected by a dataclass' validation raise
-:class:`~cmrl_ti.config.ConfigError` naming the dotted key, so a typo never silently falls back to a default.
+:class:`~cmrl_ti.config.base.ConfigError` naming the dotted key, so a typo never silently falls back to a default.
 """
 
 from __future__ import annotations
@@ -18,8 +18,10 @@ from typing import Any, Mapping
 
 import yaml
 
-from .config import Config, ConfigError, _check, camera_profile
-from .fileio import read_text
+from ..fileio import read_text
+from . import Config
+from .base import ConfigError, check
+from .sim import camera_profile
 
 def to_dict(cfg: Any) -> dict[str, Any]:
     """Nested plain dict of a config dataclass (tuples become lists, ready for YAML/JSON)."""
@@ -51,24 +53,24 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
                 errors.append(str(exc))
         raise ConfigError(errors[0] if errors else f"{key}: invalid value {value!r}")
     if origin is tuple:
-        _check(isinstance(value, (list, tuple)), key, f"expected a list, got {value!r}")
+        check(isinstance(value, (list, tuple)), key, f"expected a list, got {value!r}")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(args[0], v, f"{key}[{i}]") for i, v in enumerate(value))
-        _check(len(value) == len(args), key, f"expected {len(args)} values, got {len(value)}")
+        check(len(value) == len(args), key, f"expected {len(args)} values, got {len(value)}")
         return tuple(_convert(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
     if tp is bool:
-        _check(isinstance(value, bool), key, f"expected true/false, got {value!r}")
+        check(isinstance(value, bool), key, f"expected true/false, got {value!r}")
         return value
     if tp is int:
-        _check(isinstance(value, int) and not isinstance(value, bool), key, f"expected an integer, got {value!r}")
+        check(isinstance(value, int) and not isinstance(value, bool), key, f"expected an integer, got {value!r}")
         return value
     if tp is float:
-        _check(isinstance(value, (int, float)) and not isinstance(value, bool), key,
+        check(isinstance(value, (int, float)) and not isinstance(value, bool), key,
                f"expected a number, got {value!r}")
-        _check(math.isfinite(value), key, f"must be finite, got {value!r}")
+        check(math.isfinite(value), key, f"must be finite, got {value!r}")
         return float(value)
     if tp is str:
-        _check(isinstance(value, str), key, f"expected a string, got {value!r}")
+        check(isinstance(value, str), key, f"expected a string, got {value!r}")
         return value
     raise ConfigError(f"{key}: unsupported field type {tp!r}")
 

@@ -1,8 +1,4 @@
-"""Typed, frozen configuration: the one source of truth for every number the simulator uses.
-
-Every section is a frozen keyword-only dataclass with a docstring under each field, validated in
-``__post_init__``; invalid values raise :class:`ConfigError` naming the key. Conversion to and from nested dicts
-and YAML, and command-line overrides, live in :mod:`cmrl_ti.config_io`.
+"""Simulation sections: scene presets and families, garage geometry, camera, airframe, dynamics, reward, episode.
 
 Units are in the names (``_m``, ``_s``, ``_mps2``, ``_radps``, ``_deg``); frames follow the world frame
 of the garage: x across the room, y along it (start near y = 0, goal near y = 30), z up.
@@ -10,30 +6,12 @@ of the garage: x across the room, y along it (start near y = 0, goal near y = 30
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import types
 from dataclasses import dataclass, field
 from typing import Mapping
 
-from .train.settings import TrainConfig
-
-
-class ConfigError(ValueError):
-    """A configuration key is unknown or its value is invalid; the message names the dotted key."""
-
-
-MAX_IMAGE_SIDE_PX = 2048
-"""Largest accepted depth image side (the paper's camera is 256 x 256)."""
-MAX_ENVS = 65536
-"""Largest accepted number of parallel environments."""
-MAX_BATCH_PIXELS = 1 << 28
-"""Largest accepted environments x image pixels (1 GiB of float32 depth per step)."""
-
-
-def _check(ok: bool, key: str, message: str) -> None:
-    if not ok:
-        raise ConfigError(f"{key}: {message}")
+from .base import MAX_IMAGE_SIDE_PX, ConfigError, check
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -56,13 +34,13 @@ class ScenePreset:
 
     def __post_init__(self) -> None:
         low, high = self.diameter_range_m
-        _check(low > 0.0, "diameter_range_m", f"diameters must be positive, got {self.diameter_range_m}")
-        _check(low <= high, "diameter_range_m", f"range is upside down: {self.diameter_range_m}")
-        _check(len(self.density_radii_m) > 0, "density_radii_m", "needs at least one radius")
-        _check(all(r > 0 for r in self.density_radii_m), "density_radii_m", "radii must be positive")
-        _check(list(self.density_radii_m) == sorted(self.density_radii_m), "density_radii_m",
+        check(low > 0.0, "diameter_range_m", f"diameters must be positive, got {self.diameter_range_m}")
+        check(low <= high, "diameter_range_m", f"range is upside down: {self.diameter_range_m}")
+        check(len(self.density_radii_m) > 0, "density_radii_m", "needs at least one radius")
+        check(all(r > 0 for r in self.density_radii_m), "density_radii_m", "radii must be positive")
+        check(list(self.density_radii_m) == sorted(self.density_radii_m), "density_radii_m",
                "must be listed from dense (small radius) to sparse (large radius)")
-        _check(self.default_radius_m > 0, "default_radius_m", "must be positive")
+        check(self.default_radius_m > 0, "default_radius_m", "must be positive")
 
 
 # The paper's seven environments (Section 5.1). Radii scale with the diameter so that traversable gaps remain:
@@ -130,12 +108,12 @@ class ArenaConfig:
     def __post_init__(self) -> None:
         for name in ("room", "obstacle", "start", "goal"):
             lo, hi = getattr(self, f"{name}_min_m"), getattr(self, f"{name}_max_m")
-            _check(all(a <= b for a, b in zip(lo, hi)), f"{name}_min_m",
+            check(all(a <= b for a, b in zip(lo, hi)), f"{name}_min_m",
                    f"lower corner {lo} is not below upper corner {hi}")
-        _check(self.min_altitude_m >= 0, "min_altitude_m", "must be >= 0")
-        _check(self.endpoint_clearance_m >= 0, "endpoint_clearance_m", "must be >= 0")
-        _check(self.min_gap_m > 0, "min_gap_m", "must be positive")
-        _check(self.path_grid_m > 0, "path_grid_m", "must be positive")
+        check(self.min_altitude_m >= 0, "min_altitude_m", "must be >= 0")
+        check(self.endpoint_clearance_m >= 0, "endpoint_clearance_m", "must be >= 0")
+        check(self.min_gap_m > 0, "min_gap_m", "must be positive")
+        check(self.path_grid_m > 0, "path_grid_m", "must be positive")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -161,15 +139,15 @@ class SceneConfig:
     and goal, as evaluation does (the path-excess metric needs the stored shortest path)."""
 
     def __post_init__(self) -> None:
-        _check(self.preset in SCENE_PRESETS, "preset",
+        check(self.preset in SCENE_PRESETS, "preset",
                f"unknown preset {self.preset!r}; known: {', '.join(SCENE_PRESETS)}")
-        _check(self.radius_m is None or self.radius_m > 0, "radius_m", f"must be positive, got {self.radius_m}")
+        check(self.radius_m is None or self.radius_m > 0, "radius_m", f"must be positive, got {self.radius_m}")
         if self.radius_range_m is not None:
-            _check(len(self.radius_range_m) == 2, "radius_range_m", f"needs [low, high], got {self.radius_range_m}")
+            check(len(self.radius_range_m) == 2, "radius_range_m", f"needs [low, high], got {self.radius_range_m}")
             lo, hi = self.radius_range_m
-            _check(0 < lo <= hi, "radius_range_m", f"need 0 < low <= high, got {self.radius_range_m}")
-        _check(1 <= self.pool_size <= 100_000, "pool_size", f"must be in [1, 100000], got {self.pool_size}")
-        _check(1 <= self.max_attempts <= 10_000, "max_attempts", f"must be in [1, 10000], got {self.max_attempts}")
+            check(0 < lo <= hi, "radius_range_m", f"need 0 < low <= high, got {self.radius_range_m}")
+        check(1 <= self.pool_size <= 100_000, "pool_size", f"must be in [1, 100000], got {self.pool_size}")
+        check(1 <= self.max_attempts <= 10_000, "max_attempts", f"must be in [1, 10000], got {self.max_attempts}")
 
     @property
     def resolved_radius_m(self) -> float:
@@ -196,9 +174,9 @@ class DepthNoiseConfig:
     """Probability that a pixel is dropped (set to 0, the invalid value of real depth cameras)."""
 
     def __post_init__(self) -> None:
-        _check(self.sigma_base_m >= 0, "sigma_base_m", "must be >= 0")
-        _check(self.sigma_quadratic_per_m >= 0, "sigma_quadratic_per_m", "must be >= 0")
-        _check(0.0 <= self.dropout_prob <= 1.0, "dropout_prob", "must be in [0, 1]")
+        check(self.sigma_base_m >= 0, "sigma_base_m", "must be >= 0")
+        check(self.sigma_quadratic_per_m >= 0, "sigma_quadratic_per_m", "must be >= 0")
+        check(0.0 <= self.dropout_prob <= 1.0, "dropout_prob", "must be in [0, 1]")
 
 
 SAMPLING_MODES = ("point", "footprint")
@@ -225,13 +203,13 @@ class CameraConfig:
     """Depth noise model (off by default)."""
 
     def __post_init__(self) -> None:
-        _check(2 <= self.width_px <= MAX_IMAGE_SIDE_PX, "width_px",
+        check(2 <= self.width_px <= MAX_IMAGE_SIDE_PX, "width_px",
                f"must be in [2, {MAX_IMAGE_SIDE_PX}], got {self.width_px}")
-        _check(2 <= self.height_px <= MAX_IMAGE_SIDE_PX, "height_px",
+        check(2 <= self.height_px <= MAX_IMAGE_SIDE_PX, "height_px",
                f"must be in [2, {MAX_IMAGE_SIDE_PX}], got {self.height_px}")
-        _check(0.0 < self.hfov_deg < 179.0, "hfov_deg", f"must be in (0, 179), got {self.hfov_deg}")
-        _check(self.max_range_m > 0, "max_range_m", "must be positive")
-        _check(self.sampling in SAMPLING_MODES, "sampling", f"must be one of {SAMPLING_MODES}, got {self.sampling!r}")
+        check(0.0 < self.hfov_deg < 179.0, "hfov_deg", f"must be in (0, 179), got {self.hfov_deg}")
+        check(self.max_range_m > 0, "max_range_m", "must be positive")
+        check(self.sampling in SAMPLING_MODES, "sampling", f"must be one of {SAMPLING_MODES}, got {self.sampling!r}")
 
     @property
     def focal_px(self) -> float:
@@ -279,10 +257,10 @@ class AirframeConfig:
     """Jerk limit used when shaping commands for the real vehicle."""
 
     def __post_init__(self) -> None:
-        _check(self.body_radius_m > 0, "body_radius_m", f"must be positive, got {self.body_radius_m}")
-        _check(self.mass_kg > 0, "mass_kg", "must be positive")
-        _check(self.motor_time_constant_s >= 0, "motor_time_constant_s", "must be >= 0")
-        _check(self.max_jerk_mps3 > 0, "max_jerk_mps3", "must be positive")
+        check(self.body_radius_m > 0, "body_radius_m", f"must be positive, got {self.body_radius_m}")
+        check(self.mass_kg > 0, "mass_kg", "must be positive")
+        check(self.motor_time_constant_s >= 0, "motor_time_constant_s", "must be >= 0")
+        check(self.max_jerk_mps3 > 0, "max_jerk_mps3", "must be positive")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -306,15 +284,15 @@ class DynamicsConfig:
     """A speed above this is treated as a diverged state and ends the episode."""
 
     def __post_init__(self) -> None:
-        _check(self.control_hz > 0, "control_hz", "must be positive")
-        _check(self.substeps >= 1, "substeps", "must be >= 1")
-        _check(self.control_hz * self.substeps >= 100.0, "substeps",
+        check(self.control_hz > 0, "control_hz", "must be positive")
+        check(self.substeps >= 1, "substeps", "must be >= 1")
+        check(self.control_hz * self.substeps >= 100.0, "substeps",
                f"physics must run at >= 100 Hz, got {self.control_hz * self.substeps:g} Hz")
-        _check(all(a > 0 for a in self.accel_limit_mps2), "accel_limit_mps2", "must be positive")
-        _check(self.yaw_rate_limit_radps > 0, "yaw_rate_limit_radps", "must be positive")
+        check(all(a > 0 for a in self.accel_limit_mps2), "accel_limit_mps2", "must be positive")
+        check(self.yaw_rate_limit_radps > 0, "yaw_rate_limit_radps", "must be positive")
         lo, hi = self.lag_time_constant_range_s
-        _check(0 < lo <= hi, "lag_time_constant_range_s", f"need 0 < low <= high, got {(lo, hi)}")
-        _check(self.gravity_mps2 > 0, "gravity_mps2", "must be positive")
+        check(0 < lo <= hi, "lag_time_constant_range_s", f"need 0 < low <= high, got {(lo, hi)}")
+        check(self.gravity_mps2 > 0, "gravity_mps2", "must be positive")
 
     @property
     def dt_s(self) -> float:
@@ -325,6 +303,12 @@ class DynamicsConfig:
     def substep_dt_s(self) -> float:
         """Physics substep."""
         return 1.0 / (self.control_hz * self.substeps)
+
+    @property
+    def action_scale(self) -> tuple[float, float, float, float]:
+        """What a normalised action of 1.0 means: (a_x, a_y, a_z) m/s^2 in the yaw frame, then yaw rate rad/s."""
+        ax, ay, az = self.accel_limit_mps2
+        return (float(ax), float(ay), float(az), float(self.yaw_rate_limit_radps))
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -360,8 +344,8 @@ class RewardConfig:
     """log d_hor is evaluated at max(d_hor, this) so the reward stays finite at the goal."""
 
     def __post_init__(self) -> None:
-        _check(self.v_max_mps > 0, "v_max_mps", "must be positive")
-        _check(self.min_log_distance_m > 0, "min_log_distance_m", "must be positive")
+        check(self.v_max_mps > 0, "v_max_mps", "must be positive")
+        check(self.min_log_distance_m > 0, "min_log_distance_m", "must be positive")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -374,197 +358,5 @@ class EpisodeConfig:
     """Time limit (truncation, not termination); the release caps episodes at 100 s."""
 
     def __post_init__(self) -> None:
-        _check(self.arrive_radius_m > 0, "arrive_radius_m", "must be positive")
-        _check(self.max_episode_s > 0, "max_episode_s", "must be positive")
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# Representation (paper Section 3)
-# ----------------------------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, kw_only=True)
-class CollisionAwareConfig:
-    """Collision-aware (CA) preprocessing: edges -> back-projection -> inflation -> fusion with the raw depth."""
-
-    d_uav_m: float = 0.3
-    """Effective UAV size (twice the default body radius; the release used 0.2 m). Edge points grow into
-    spheres of diameter d_uav and the raw depth is pulled in by d_uav / 2."""
-    canny_low: int = 30
-    """Lower Canny threshold on the depth image scaled to 0-255 over the max range (release: 30)."""
-    canny_high: int = 50
-    """Upper Canny threshold (release: 50)."""
-    min_jump_ratio: float = 0.1
-    """An edge pixel is kept only where depth jumps by more than this fraction within its 3 x 3 neighbourhood:
-    a true discontinuity, not the smooth gradient of the floor at low resolution."""
-    snap_radius_px: int = 2
-    """Each edge pixel moves onto the obstacle side: to the pixel closest to it, within this radius, whose depth
-    is within ``1 + min_jump_ratio`` of the window's minimum (``min_jump_ratio = 0``: the minimum itself)."""
-
-    def __post_init__(self) -> None:
-        _check(self.d_uav_m > 0, "d_uav_m", f"must be positive, got {self.d_uav_m}")
-        _check(0 <= self.canny_low <= self.canny_high <= 255, "canny_low", "need 0 <= low <= high <= 255")
-        _check(self.min_jump_ratio >= 0, "min_jump_ratio", "must be >= 0")
-        _check(self.snap_radius_px >= 0, "snap_radius_px", "must be >= 0")
-
-
-@dataclass(frozen=True, kw_only=True)
-class VAEConfig:
-    """VAE: six convolutions + two linear heads (mu, log-variance), six transposed convolutions + sigmoid."""
-
-    latent_dim: int = 64
-    """n_z."""
-    lambda_kl: float = 1.0
-    """Weight of the KL term; the reconstruction term is the per-image summed squared error (release: summed
-    MSE with KL weight 1), so the two stay on the release's scale."""
-    learning_rate: float = 1e-3
-    """Adam learning rate (halved on plateau)."""
-    batch_size: int = 64
-    """Images per batch."""
-    max_epochs: int = 40
-    """Upper bound on epochs; training normally ends by early stopping on the held-out loss (``patience``) or
-    at ``time_budget_s``."""
-    time_budget_s: float = 720.0
-    """Wall-clock budget: no new epoch starts after this (about 60 s an epoch for 60 k frames at 64 x 64 on
-    one core). The metrics record which of patience, budget or ``max_epochs`` ended the fit."""
-    patience: int = 3
-    """Epochs without held-out improvement before stopping."""
-    val_fraction: float = 0.1
-    """Held-out fraction (split by episode)."""
-
-    def __post_init__(self) -> None:
-        _check(self.latent_dim >= 1, "latent_dim", "must be >= 1")
-        _check(self.lambda_kl >= 0, "lambda_kl", "must be >= 0")
-        _check(self.learning_rate > 0, "learning_rate", "must be positive")
-        _check(1 <= self.batch_size <= MAX_ENVS, "batch_size", f"must be in [1, {MAX_ENVS}], got {self.batch_size}")
-        _check(self.max_epochs >= 1, "max_epochs", "must be >= 1")
-        _check(self.time_budget_s > 0, "time_budget_s", "must be positive")
-        _check(self.patience >= 1, "patience", "must be >= 1")
-        _check(0.0 < self.val_fraction < 1.0, "val_fraction", "must be in (0, 1)")
-
-
-@dataclass(frozen=True, kw_only=True)
-class MemoryConfig:
-    """LSTM memory over VAE means, trained to reconstruct the frames at t - T and t."""
-
-    hidden_dim: int = 256
-    """LSTM hidden units."""
-    horizon_steps: int = 10
-    """T: the past frame reconstructed, in control steps (1 s at 10 Hz)."""
-    sequence_length: int = 32
-    """Chunk (``carry_state``) or window length, in steps: gradients flow back this far."""
-    carry_state: bool = True
-    """Train the way the policy runs: whole episodes from their first step, in consecutive chunks with the
-    LSTM state carried between them (truncated BPTT), so that step 500 of an episode is in the training
-    distribution. ``False``: independent windows from a zero state (the release's way)."""
-    learning_rate: float = 1e-3
-    """Adam learning rate."""
-    batch_size: int = 32
-    """Sequences per batch."""
-    max_epochs: int = 40
-    """Upper bound on epochs (about 80 s each for the default dataset on one core); see ``time_budget_s``."""
-    time_budget_s: float = 720.0
-    """Wall-clock budget: no new epoch starts after this."""
-    patience: int = 3
-    """Epochs without held-out improvement before stopping."""
-
-    def __post_init__(self) -> None:
-        _check(self.hidden_dim >= 1, "hidden_dim", "must be >= 1")
-        _check(self.horizon_steps >= 1, "horizon_steps", "must be >= 1")
-        _check(self.sequence_length > self.horizon_steps, "sequence_length", "must exceed horizon_steps")
-        _check(self.learning_rate > 0, "learning_rate", "must be positive")
-        _check(1 <= self.batch_size <= MAX_ENVS, "batch_size", f"must be in [1, {MAX_ENVS}], got {self.batch_size}")
-        _check(self.max_epochs >= 1, "max_epochs", "must be >= 1")
-        _check(self.time_budget_s > 0, "time_budget_s", "must be positive")
-        _check(self.patience >= 1, "patience", "must be >= 1")
-
-
-@dataclass(frozen=True, kw_only=True)
-class RepresentConfig:
-    """Everything the representation stage needs."""
-
-    ca: CollisionAwareConfig = field(default_factory=CollisionAwareConfig)
-    """CA preprocessing."""
-    vae: VAEConfig = field(default_factory=VAEConfig)
-    """VAE."""
-    memory: MemoryConfig = field(default_factory=MemoryConfig)
-    """LSTM memory."""
-
-
-@dataclass(frozen=True, kw_only=True)
-class DeployConfig:
-    """Deployment: setpoint shaping limits and the nodes' timing."""
-
-    max_speed_mps: float = 4.0
-    """Speed limit (each axis) of the shaped setpoints."""
-    max_jerk_mps3: float = 40.0
-    """Jerk limit (each axis) of the shaped setpoints: a 4 m/s^2 step in 0.1 s, as fast as the training
-    dynamics' 0.1 s acceleration lag."""
-    max_yaw_accel_radps2: float = 12.0
-    """Yaw acceleration limit of the shaped setpoints: the full 0.6 rad/s yaw rate in 0.05 s. The policy was
-    trained with yaw-rate commands that act at once; 2 rad/s^2 and 10 rad/s^3 dropped HIL success on 20
-    nominal layouts from 0.95 to 0.75 (synchronous test of the deployed chain)."""
-    max_yaw_jerk_radps3: float = 500.0
-    """Yaw jerk limit of the shaped setpoints."""
-    setpoint_hz: float = 100.0
-    """Shaper output and vehicle (HIL) rate."""
-    command_timeout_s: float = 0.3
-    """Shaper watchdog: no valid command for this long -> failsafe (brake, hold)."""
-    stale_depth_s: float = 0.3
-    """Policy node: newest depth older than this -> stop commanding."""
-    stale_odom_s: float = 0.2
-    """Policy node: newest odometry older than this -> stop commanding."""
-
-    def __post_init__(self) -> None:
-        for k in ("max_speed_mps", "max_jerk_mps3", "max_yaw_accel_radps2", "max_yaw_jerk_radps3", "setpoint_hz",
-                  "command_timeout_s", "stale_depth_s", "stale_odom_s"):
-            _check(getattr(self, k) > 0, k, "must be positive")
-
-
-@dataclass(frozen=True, kw_only=True)
-class Config:
-    """Everything one simulation run needs."""
-
-    scene: SceneConfig = field(default_factory=SceneConfig)
-    """Scene family."""
-    arena: ArenaConfig = field(default_factory=ArenaConfig)
-    """Garage geometry."""
-    camera: CameraConfig = field(default_factory=lambda: CAMERA_PROFILES["cpu"])
-    """Depth camera."""
-    airframe: AirframeConfig = field(default_factory=AirframeConfig)
-    """Vehicle."""
-    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
-    """Point-mass dynamics."""
-    reward: RewardConfig = field(default_factory=RewardConfig)
-    """Reward terms."""
-    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
-    """Episode limits."""
-    represent: RepresentConfig = field(default_factory=RepresentConfig)
-    """CA preprocessing, VAE and LSTM."""
-    train: TrainConfig = field(default_factory=TrainConfig)
-    """PPO and the training pipeline's stages (``train/settings.py``)."""
-    deploy: DeployConfig = field(default_factory=DeployConfig)
-    """Deployment nodes."""
-    num_envs: int = 512
-    """Parallel environments."""
-    seed: int = 0
-    """Master seed: scene pool, episode randomisation and noise derive from it."""
-
-    def __post_init__(self) -> None:
-        _check(1 <= self.num_envs <= MAX_ENVS, "num_envs", f"must be in [1, {MAX_ENVS}], got {self.num_envs}")
-        pixels = self.num_envs * self.camera.width_px * self.camera.height_px
-        _check(pixels <= MAX_BATCH_PIXELS, "num_envs",
-               f"{self.num_envs} environments x {self.camera.width_px} x {self.camera.height_px} px is "
-               f"{pixels:,} depth pixels a step, above the {MAX_BATCH_PIXELS:,} limit ({MAX_BATCH_PIXELS * 4 >> 30} GiB "
-               "of float32); use fewer environments or a smaller image")
-        _check(self.seed >= 0, "seed", "must be >= 0")
-
-    @property
-    def max_episode_steps(self) -> int:
-        """Time limit in control steps."""
-        return int(round(self.episode.max_episode_s * self.dynamics.control_hz))
-
-    def with_profile(self, name: str) -> Config:
-        """This configuration with the camera replaced by the named profile."""
-        return dataclasses.replace(self, camera=camera_profile(name))
-
+        check(self.arrive_radius_m > 0, "arrive_radius_m", "must be positive")
+        check(self.max_episode_s > 0, "max_episode_s", "must be positive")

@@ -11,12 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-
-def _check(ok: bool, key: str, message: str) -> None:
-    if not ok:
-        from ..config import ConfigError  # here: config.py imports this module
-
-        raise ConfigError(f"{key}: {message}")
+from .base import check
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -62,13 +57,13 @@ class PPOConfig:
     """Gradient clip (release: 0.5)."""
 
     def __post_init__(self) -> None:
-        _check(self.num_steps_per_env >= 1, "num_steps_per_env", "must be >= 1")
-        _check(self.num_learning_epochs >= 1, "num_learning_epochs", "must be >= 1")
-        _check(self.num_mini_batches >= 1, "num_mini_batches", "must be >= 1")
-        _check(self.init_std > 0, "init_std", "must be positive")
-        _check(self.learning_rate > 0, "learning_rate", "must be positive")
-        _check(self.schedule in ("adaptive", "fixed"), "schedule", f"must be adaptive or fixed, got {self.schedule!r}")
-        _check(all(d >= 1 for d in self.actor_hidden_dims + self.critic_hidden_dims), "actor_hidden_dims",
+        check(self.num_steps_per_env >= 1, "num_steps_per_env", "must be >= 1")
+        check(self.num_learning_epochs >= 1, "num_learning_epochs", "must be >= 1")
+        check(self.num_mini_batches >= 1, "num_mini_batches", "must be >= 1")
+        check(self.init_std > 0, "init_std", "must be positive")
+        check(self.learning_rate > 0, "learning_rate", "must be positive")
+        check(self.schedule in ("adaptive", "fixed"), "schedule", f"must be adaptive or fixed, got {self.schedule!r}")
+        check(all(d >= 1 for d in self.actor_hidden_dims + self.critic_hidden_dims), "actor_hidden_dims",
                "hidden sizes must be >= 1")
 
     def runner_cfg(self) -> dict:
@@ -109,11 +104,11 @@ class PolicyStageConfig:
     highest mean success, ties to the later one; see ``train/ppo.py:select_best``)."""
 
     def __post_init__(self) -> None:
-        _check(self.select in ("last", "best"), "select", f"must be last or best, got {self.select!r}")
-        _check(self.max_iterations >= 1, "max_iterations", "must be >= 1")
-        _check(self.eval_every >= 1, "eval_every", "must be >= 1")
-        _check(self.checkpoint_every >= 1, "checkpoint_every", "must be >= 1")
-        _check(self.stop_success is None or 0 < self.stop_success <= 1, "stop_success", "must be in (0, 1]")
+        check(self.select in ("last", "best"), "select", f"must be last or best, got {self.select!r}")
+        check(self.max_iterations >= 1, "max_iterations", "must be >= 1")
+        check(self.eval_every >= 1, "eval_every", "must be >= 1")
+        check(self.checkpoint_every >= 1, "checkpoint_every", "must be >= 1")
+        check(self.stop_success is None or 0 < self.stop_success <= 1, "stop_success", "must be in (0, 1]")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -139,12 +134,12 @@ class CoverageConfig:
 
     def __post_init__(self) -> None:
         fr = (self.noisy_fraction, self.yaw_fraction, self.wall_fraction)
-        _check(all(0 <= f <= 1 for f in fr) and sum(fr) <= 1 + 1e-9, "noisy_fraction",
+        check(all(0 <= f <= 1 for f in fr) and sum(fr) <= 1 + 1e-9, "noisy_fraction",
                f"fractions must be in [0, 1] and sum to at most 1, got {fr}")
-        _check(self.action_noise_std >= 0, "action_noise_std", "must be >= 0")
-        _check(0 <= self.yaw_offset_max_deg <= 180, "yaw_offset_max_deg", "must be in [0, 180]")
+        check(self.action_noise_std >= 0, "action_noise_std", "must be >= 0")
+        check(0 <= self.yaw_offset_max_deg <= 180, "yaw_offset_max_deg", "must be in [0, 180]")
         lo, hi = self.wall_band_m
-        _check(0 <= lo <= hi, "wall_band_m", f"need 0 <= low <= high, got {self.wall_band_m}")
+        check(0 <= lo <= hi, "wall_band_m", f"need 0 <= low <= high, got {self.wall_band_m}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -177,10 +172,10 @@ class TrainConfig:
     diameters at radii 2.0-3.5 m) or ``training`` (the paper's: nominal at the training radius only)."""
 
     def __post_init__(self) -> None:
-        _check(self.eval_protocol in ("validation", "training"), "eval_protocol",
+        check(self.eval_protocol in ("validation", "training"), "eval_protocol",
                f"must be validation or training, got {self.eval_protocol!r}")
-        _check(self.collect_episodes >= 2, "collect_episodes", "must be >= 2 (one is held out)")
-        _check(self.collect_envs >= 1, "collect_envs", "must be >= 1")
+        check(self.collect_episodes >= 2, "collect_episodes", "must be >= 2 (one is held out)")
+        check(self.collect_envs >= 1, "collect_envs", "must be >= 1")
         if self.final_radius_range_m is not None:
             lo, hi = self.final_radius_range_m
-            _check(0 < lo <= hi, "final_radius_range_m", f"need 0 < low <= high, got {self.final_radius_range_m}")
+            check(0 < lo <= hi, "final_radius_range_m", f"need 0 < low <= high, got {self.final_radius_range_m}")
