@@ -165,11 +165,11 @@ def run_encoder(args: argparse.Namespace) -> int:
 
 
 def run_deploy(args: argparse.Namespace) -> int:
-    from cmrl_ti import runtime
-    from cmrl_ti.deploy.bench import bench_hil, bench_inference, bench_loopback
-    from cmrl_ti.agent.manifest import read_manifest
-
     import tempfile
+
+    from cmrl_ti import runtime
+    from cmrl_ti.agent.manifest import read_manifest
+    from cmrl_ti.deploy.bench import bench_hil, bench_inference, bench_loopback
 
     read_manifest(args.policy)
     cfg = build_config(args)
@@ -203,9 +203,9 @@ def run_dashboard(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     import numpy as np
+    from cmrl_ti.dashboard.app import Dashboard, make_settings
 
     from cmrl_ti import runtime
-    from cmrl_ti.dashboard.app import Dashboard, make_settings
 
     cfg = build_config(args)
     policy = args.policy or ("policies/cmrl" if Path("policies/cmrl/manifest.json").is_file() else "baseline/reactive")

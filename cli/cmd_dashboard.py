@@ -50,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
         view.run(args.duration)
         return 0
     from cmrl_ti.dashboard.app import Dashboard, make_settings, policy_choices
+
     from cmrl_ti.agent.loading import load_policy
 
     policies = list(args.policy or [])

@@ -47,9 +47,9 @@ def run_collect(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
     from cmrl_ti import runtime
-    from cmrl_ti.config.io import to_dict
     from cmrl_ti.agent.loading import load_policy
     from cmrl_ti.agent.manifest import camera_signature
+    from cmrl_ti.config.io import to_dict
     from cmrl_ti.represent.dataset import DatasetWriter, collect
     from cmrl_ti.sim.scene import generate_pool
     from cmrl_ti.sim.scene_batch import pack_scenes

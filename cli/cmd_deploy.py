@@ -114,8 +114,8 @@ def _log(line: str) -> None:
 
 def run_policy(args: argparse.Namespace) -> int:
     from cmrl_ti import runtime
-    from cmrl_ti.deploy.nodes import run_policy as node
     from cmrl_ti.agent.manifest import read_manifest
+    from cmrl_ti.deploy.nodes import run_policy as node
 
     cfg = build_config(args)
     read_manifest(args.policy)  # fail fast on a bad folder
@@ -137,7 +137,7 @@ def run_shaper(args: argparse.Namespace) -> int:
 
 
 def _flights(scenes, cfg, count: int, seed: int):
-    from cmrl_ti.evaluate.protocol import plan_for_scene
+    from cmrl_ti.sim.plans import plan_for_scene
 
     out = []
     for k, scene in enumerate(scenes):
@@ -201,8 +201,8 @@ def run_replay(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from cmrl_ti import runtime
-    from cmrl_ti.deploy.bag import replay_bag
     from cmrl_ti.agent.manifest import read_manifest
+    from cmrl_ti.deploy.bag import replay_bag
 
     cfg = build_config(args)
     read_manifest(args.policy)
@@ -241,8 +241,8 @@ def run_record(args: argparse.Namespace) -> int:
 
 
 def run_all(args: argparse.Namespace) -> int:
-    from cmrl_ti.deploy.launch import launch
     from cmrl_ti.agent.manifest import read_manifest
+    from cmrl_ti.deploy.launch import launch
     from cmrl_ti.sim.scene import Scene
 
     if args.flights < 1:

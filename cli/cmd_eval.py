@@ -49,12 +49,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     from cmrl_ti import runtime
-    from cmrl_ti.evaluate.metrics import summarize
-    from cmrl_ti.evaluate.protocol import build_plan, make_protocol, parse_presets, plan_for_scene
     from cmrl_ti.agent.manifest import camera_signature, read_manifest
+    from cmrl_ti.evaluate.metrics import summarize
+    from cmrl_ti.evaluate.protocol import build_plan, make_protocol, parse_presets
+    from cmrl_ti.sim.plans import plan_for_scene
     from cmrl_ti.sim.scene import Scene
 
     if not args.policy or not args.out:

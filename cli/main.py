@@ -12,7 +12,19 @@ import sys
 
 from cmrl_ti.config import ConfigError
 
-from . import cmd_bench, cmd_ca, cmd_dashboard, cmd_dataset, cmd_demo, cmd_deploy, cmd_eval, cmd_plot, cmd_render, cmd_scene, cmd_train
+from . import (
+    cmd_bench,
+    cmd_ca,
+    cmd_dashboard,
+    cmd_dataset,
+    cmd_demo,
+    cmd_deploy,
+    cmd_eval,
+    cmd_plot,
+    cmd_render,
+    cmd_scene,
+    cmd_train,
+)
 from .common import CommandError, remove_created_dirs
 
 COMMANDS = (cmd_demo, cmd_train, cmd_eval, cmd_deploy, cmd_dashboard, cmd_plot, cmd_scene, cmd_render, cmd_ca, cmd_dataset, cmd_bench)

@@ -19,8 +19,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from cmrl_ti.config import Config
 from cmrl_ti.agent.loading import load_policy
+from cmrl_ti.config import Config
 from cmrl_ti.sim import dynamics
 from cmrl_ti.sim.scene import Scene, generate_scene
 from cmrl_ti.sim.scene_batch import pack_scenes

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from cmrl_ti.cli.main import main
 
 SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "cmrl"

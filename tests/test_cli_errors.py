@@ -11,8 +11,8 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from cmrl_ti.cli.main import main
+
 from cmrl_ti.sim.scene import generate_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -214,10 +214,10 @@ def test_checkpoints_load_with_weights_only(tmp_path):
 def test_edited_manifest_camera_is_refused(tmp_path):
     import shutil
 
-    from cmrl_ti.config import Config
     from cmrl_ti.agent.base import PolicyError
     from cmrl_ti.agent.loading import load_policy
     from cmrl_ti.agent.manifest import MANIFEST
+    from cmrl_ti.config import Config
 
     folder = tmp_path / "cmrl"
     shutil.copytree(ROOT / "policies" / "cmrl", folder)

@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import make_scene
 
 from cmrl_ti.config import CAMERA_PROFILES, CollisionAwareConfig
-from conftest import make_scene
 
 # 63 x 63: an odd size puts the centre pixel's ray exactly on the optical axis and row 31 in the level plane.
 ODD = dataclasses.replace(CAMERA_PROFILES["cpu"], width_px=63, height_px=63, sampling="point")

@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 
-
 from cmrl_ti.represent import dataset as ds_mod
 from cmrl_ti.represent.dataset import DatasetWriter, collect, load_dataset, read_manifest
 
@@ -98,8 +97,8 @@ def test_collect_records_whole_episodes(rt, tmp_path):
 
 
 def test_episode_kinds_follow_the_fractions():
-    from cmrl_ti.represent.dataset import episode_kinds
     from cmrl_ti.config.train import CoverageConfig
+    from cmrl_ti.represent.dataset import episode_kinds
 
     kinds = episode_kinds(50, CoverageConfig(noisy_fraction=0.3, yaw_fraction=0.2, wall_fraction=0.1), seed=3)
     assert {k: kinds.count(k) for k in set(kinds)} == {"noisy": 15, "yaw": 10, "wall": 5, "plain": 20}
@@ -111,11 +110,11 @@ def test_episode_kinds_follow_the_fractions():
 def test_collect_with_coverage_records_the_stated_mix(rt, tmp_path):
     from cmrl_ti.baselines.reactive import ReactiveController
     from cmrl_ti.config import Config, EpisodeConfig
+    from cmrl_ti.config.train import CoverageConfig
     from cmrl_ti.represent.dataset import episode_kinds
     from cmrl_ti.sim.scene import generate_pool
     from cmrl_ti.sim.scene_batch import pack_scenes
     from cmrl_ti.sim.world import World
-    from cmrl_ti.config.train import CoverageConfig
 
     cov = CoverageConfig(noisy_fraction=0.25, yaw_fraction=0.25, wall_fraction=0.25, yaw_offset_max_deg=60.0)
     cfg = Config(episode=EpisodeConfig(max_episode_s=2.0), num_envs=4)

@@ -238,8 +238,8 @@ def test_policy_core_commands_only_with_fresh_inputs_and_stops_at_the_goal():
 
 
 def test_onnx_runtime_matches_torch_policy():
-    from cmrl_ti.agent.onnx import OnnxPolicy
     from cmrl_ti.agent.loading import load_policy
+    from cmrl_ti.agent.onnx import OnnxPolicy
 
     if not SHIPPED.is_dir():
         pytest.skip("no shipped policy")
@@ -348,11 +348,11 @@ def test_killing_the_policy_process_makes_the_vehicle_brake_and_hold(tmp_path, r
 
 @pytest.mark.skipif(not SHIPPED.is_dir(), reason="no shipped policy")
 def test_record_then_finetune_exports_a_working_policy(tmp_path, rt):
+    from cmrl_ti.agent.loading import load_policy
+    from cmrl_ti.agent.manifest import read_manifest
     from cmrl_ti.deploy.launch import free_port
     from cmrl_ti.deploy.nodes import run_record
     from cmrl_ti.deploy.transport import Node
-    from cmrl_ti.agent.loading import load_policy
-    from cmrl_ti.agent.manifest import read_manifest
     from cmrl_ti.represent.dataset import load_dataset
     from cmrl_ti.train.finetune import finetune
 

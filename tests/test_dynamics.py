@@ -7,10 +7,10 @@ import math
 
 import pytest
 import torch
+from conftest import make_scene
 
 from cmrl_ti.config import Config, DynamicsConfig, SceneConfig
 from cmrl_ti.sim import dynamics
-from conftest import make_scene
 
 
 def make_world(cylinders=(), n=1, lag_s=0.1, **start):

@@ -5,14 +5,13 @@ from __future__ import annotations
 import dataclasses
 import json
 
-
 import numpy as np
 import pytest
 import torch
+from conftest import make_scene
 
 from cmrl_ti.config import Config, EpisodeConfig, SceneConfig
 from cmrl_ti.evaluate.metrics import aggregate
-from conftest import make_scene
 
 
 def row(**kw):
@@ -110,9 +109,9 @@ def test_compaction_gives_the_same_flights(rt):
 
 
 def test_protocol_is_deterministic_and_policies_fly_identical_scenes(rt, tmp_path):
+    from cmrl_ti.agent.manifest import write_manifest
     from cmrl_ti.evaluate.protocol import build_plan, make_protocol
     from cmrl_ti.evaluate.runner import evaluate
-    from cmrl_ti.agent.manifest import write_manifest
 
     cfg = dataclasses.replace(Config(), episode=EpisodeConfig(max_episode_s=15.0))
     spec = make_protocol("quick", ("ultra-small", "extra-large"), seed=3, repetitions=1, flights=3)
@@ -138,10 +137,10 @@ def test_protocol_is_deterministic_and_policies_fly_identical_scenes(rt, tmp_pat
 
 
 def test_policy_folder_missing_or_for_another_camera_is_refused(rt, tmp_path):
-    from cmrl_ti.config import CAMERA_PROFILES
     from cmrl_ti.agent.base import PolicyError
     from cmrl_ti.agent.loading import load_policy
     from cmrl_ti.agent.manifest import write_manifest
+    from cmrl_ti.config import CAMERA_PROFILES
 
     cfg = Config()
     with pytest.raises(PolicyError, match="does not exist"):
@@ -160,6 +159,7 @@ def test_policy_folder_missing_or_for_another_camera_is_refused(rt, tmp_path):
 
 def test_eval_cli_writes_every_output_deterministically(rt, tmp_path, capsys):
     from cmrl_ti.cli.main import main
+
     from cmrl_ti.evaluate.report import validate_results
 
     argv = ["eval", "--policy", "baseline/reactive", "--envs", "ultra-small,extra-large,mixed", "--repetitions", "1",

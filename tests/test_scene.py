@@ -11,8 +11,16 @@ import pytest
 from scipy.spatial.distance import pdist, squareform
 
 from cmrl_ti.config import SCENE_PRESETS, ArenaConfig, Config, ConfigError, SceneConfig, scene_preset
-from cmrl_ti.sim.scene import (SCENE_FORMAT, Scene, _fit_radii, derive_seed, generate_pool, generate_scene,
-                               shortest_path, shortest_path_length_m)
+from cmrl_ti.sim.scene import (
+    SCENE_FORMAT,
+    Scene,
+    _fit_radii,
+    derive_seed,
+    generate_pool,
+    generate_scene,
+    shortest_path,
+    shortest_path_length_m,
+)
 
 ARENA = ArenaConfig()
 BODY_M = 0.15

@@ -6,10 +6,10 @@ import math
 
 import pytest
 import torch
+from conftest import make_scene
 
 from cmrl_ti.config import Config, EpisodeConfig, RewardConfig, SceneConfig
 from cmrl_ti.sim import dynamics
-from conftest import make_scene
 
 
 def make_world(n=1, cylinders=(), **cfg_kw):

@@ -10,14 +10,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
-from cmrl_ti.config.io import load_config
 from cmrl_ti.agent.base import PolicyError
 from cmrl_ti.agent.loading import load_policy
 from cmrl_ti.agent.manifest import read_manifest
+from cmrl_ti.config.io import load_config
 
 TINY = [
     "num_envs=8", "camera.width_px=32", "camera.height_px=32", "scene.pool_size=4", "episode.max_episode_s=5.0",
@@ -80,7 +79,7 @@ def test_every_stage_produces_loadable_artifacts(cmrl_run):
 
 def test_exported_folder_has_manifest_and_flies(cmrl_run, rt):
     from cmrl_ti.evaluate.flights import fly
-    from cmrl_ti.evaluate.protocol import plan_for_scene
+    from cmrl_ti.sim.plans import plan_for_scene
     from cmrl_ti.sim.scene import generate_scene
     from cmrl_ti.sim.scene_batch import pack_scenes
     from cmrl_ti.sim.world import World
@@ -163,11 +162,11 @@ def test_plot_curves_writes_png(cmrl_run, tmp_path):
 
 
 def _trainer(rt, out, cfg, iterations=4, plan=None):
+    from cmrl_ti.config.train import PolicyStageConfig
     from cmrl_ti.represent.encoder import FrozenEncoder
     from cmrl_ti.sim.scene import generate_pool
     from cmrl_ti.sim.scene_batch import pack_scenes
     from cmrl_ti.train.ppo import PPOTrainer
-    from cmrl_ti.config.train import PolicyStageConfig
 
     pool = pack_scenes(generate_pool(cfg, 2, 0))
     enc = FrozenEncoder.random(32, 32, 10.0, seed=1, latent_dim=8, hidden_dim=16)
@@ -220,8 +219,8 @@ def test_actor_copy_matches_rsl_rl_deterministic_output(rt, tmp_path):
 
 @pytest.mark.parametrize("memory", [True, False])
 def test_onnx_equals_torch_on_recorded_inputs(rt, tmp_path, memory):
-    from cmrl_ti.represent.encoder import FrozenEncoder
     from cmrl_ti.agent.actor import Actor
+    from cmrl_ti.represent.encoder import FrozenEncoder
     from cmrl_ti.train.export import export_onnx, record_inputs, verify_onnx
 
     cfg = tiny_cfg()

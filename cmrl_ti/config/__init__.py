@@ -17,12 +17,26 @@ from dataclasses import dataclass, field
 from .base import MAX_BATCH_PIXELS, MAX_ENVS, MAX_IMAGE_SIDE_PX, ConfigError, FitConfig, check
 from .deploy import DeployConfig
 from .represent import CollisionAwareConfig, MemoryConfig, RepresentConfig, VAEConfig
-from .sim import (CAMERA_PROFILES, SAMPLING_MODES, SCENE_PRESETS, AirframeConfig, ArenaConfig, CameraConfig,
-                  DepthNoiseConfig, DynamicsConfig, EpisodeConfig, RewardConfig, SceneConfig, ScenePreset,
-                  camera_profile, scene_preset)
+from .sim import (
+    CAMERA_PROFILES,
+    SAMPLING_MODES,
+    SCENE_PRESETS,
+    TEST_PRESETS,
+    AirframeConfig,
+    ArenaConfig,
+    CameraConfig,
+    DepthNoiseConfig,
+    DynamicsConfig,
+    EpisodeConfig,
+    RewardConfig,
+    SceneConfig,
+    ScenePreset,
+    camera_profile,
+    scene_preset,
+)
 from .train import CoverageConfig, PolicyStageConfig, PPOConfig, TrainConfig
 
-__all__ = ["CAMERA_PROFILES", "MAX_BATCH_PIXELS", "MAX_ENVS", "MAX_IMAGE_SIDE_PX", "SAMPLING_MODES", "SCENE_PRESETS",
+__all__ = ["CAMERA_PROFILES", "MAX_BATCH_PIXELS", "MAX_ENVS", "MAX_IMAGE_SIDE_PX", "SAMPLING_MODES", "SCENE_PRESETS", "TEST_PRESETS",
            "AirframeConfig", "ArenaConfig", "CameraConfig", "CollisionAwareConfig", "Config", "ConfigError",
            "CoverageConfig", "DeployConfig", "DepthNoiseConfig", "DynamicsConfig", "EpisodeConfig", "FitConfig",
            "MemoryConfig", "PPOConfig", "PolicyStageConfig", "RepresentConfig", "RewardConfig", "SceneConfig",

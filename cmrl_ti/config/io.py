@@ -23,6 +23,7 @@ from . import Config
 from .base import ConfigError, check
 from .sim import camera_profile
 
+
 def to_dict(cfg: Any) -> dict[str, Any]:
     """Nested plain dict of a config dataclass (tuples become lists, ready for YAML/JSON)."""
 

@@ -202,8 +202,8 @@ def bench_hil(policy_dir: str, cfg: Config, out_dir, scenes: int = 20, seed: int
     """Success of the same ``scenes`` nominal layouts (own start and goal) in simulation and in HIL."""
     from pathlib import Path
 
-    from ..evaluate.flights import fly
     from ..agent.loading import load_policy
+    from ..evaluate.flights import fly
     from ..sim.scene import derive_seed, generate_scene
     from ..sim.scene_batch import pack_scenes
     from ..sim.world import World

@@ -16,6 +16,7 @@ The policy is any :class:`cmrl_ti.agent.base.Policy`: the torch encoder + actor 
 from __future__ import annotations
 
 import time
+
 import numpy as np
 import torch
 

@@ -19,10 +19,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..sim.plans import FlightPlan
 from .flights import FlightRecord
-from .protocol import FlightPlan
 from .report import RESULTS_FORMAT
-
 
 
 def flight_rows(policy: str, plan: FlightPlan, record: FlightRecord, flight_ids: np.ndarray) -> list[dict[str, Any]]:

@@ -21,7 +21,7 @@ import numpy as np
 from ..config import Config
 from ..config.io import to_dict
 from ..fileio import atomic_write
-from .protocol import FlightPlan, ProtocolSpec, _plan
+from ..sim.plans import FlightPlan, ProtocolSpec, make_plan
 
 CACHE_FORMAT = "cmrl-plan/1"
 
@@ -67,7 +67,7 @@ def load_plan(path: Path, spec: ProtocolSpec) -> FlightPlan:
     scenes = [Scene.from_json_dict(json.loads(str(t)), source=str(path)) for t in cols.pop("scenes")]
     cols["preset"] = [str(p) for p in cols["preset"]]
     cols["start_m"], cols["goal_m"] = list(cols["start_m"]), list(cols["goal_m"])
-    return _plan(spec, scenes, cols, {"plan_s": 0.0, "plan_cached": 1.0})
+    return make_plan(spec, scenes, cols, {"plan_s": 0.0, "plan_cached": 1.0})
 
 
 def cached_plan(spec: ProtocolSpec, cfg: Config, cache_dir: Path | None, build) -> FlightPlan:

@@ -8,14 +8,14 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from ..config import Config
 from ..agent.base import Policy
 from ..agent.loading import load_policy
+from ..config import Config
+from ..sim.plans import FlightPlan
 from ..sim.scene_batch import pack_scenes
 from ..sim.world import World
 from .flights import fly
 from .metrics import flight_rows
-from .protocol import FlightPlan
 
 
 def sample_flights(plan: FlightPlan, per_preset: int = 12) -> np.ndarray:

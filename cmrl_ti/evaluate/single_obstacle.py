@@ -24,8 +24,8 @@ import numpy as np
 
 from ..config import Config
 from ..sim.paths import shortest_path_length_m
+from ..sim.plans import FlightPlan, ProtocolSpec
 from ..sim.scene import Scene, derive_seed
-from .protocol import FlightPlan, ProtocolSpec
 
 DIAMETERS_M: tuple[float, ...] = (0.01, 0.03, 0.1, 0.3, 0.5, 1.0, 2.0, 3.0, 4.0, 5.0)
 """Cylinder diameters swept, metres (the paper's 1 cm to 5 m)."""

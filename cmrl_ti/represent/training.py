@@ -32,8 +32,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch.utils.tensorboard import SummaryWriter
 
 from ..config import MemoryConfig, VAEConfig
-from ..fileio import atomic_save, load_checkpoint, sha256_file
 from ..config.io import to_dict
+from ..fileio import atomic_save, load_checkpoint, sha256_file
 from .checkpoint import with_hash
 from .memory import MEMORY_FORMAT, Memory, load_memory, memory_loss
 from .vae import VAE, VAE_FORMAT, load_vae, normalize_depth, vae_loss

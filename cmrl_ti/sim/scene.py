@@ -31,6 +31,7 @@ from scipy.stats import qmc
 from cmrl_ti.config import AirframeConfig, ArenaConfig, Config, EpisodeConfig, scene_preset
 
 from ..fileio import atomic_write_text, read_text
+from .endpoints import surface_gap_m
 from .paths import shortest_path, shortest_path_length_m
 
 __all__ = ["SCENE_FORMAT", "Scene", "check_geometry", "derive_seed", "generate_pool", "generate_scene", "shortest_path",
@@ -160,7 +161,7 @@ def check_geometry(cylinders_m: np.ndarray, room_min_m, room_max_m, start_m, goa
                   f"{inner_hi.tolist()} (walls and ceiling at least body_radius_m {body_radius_m:g} m away, "
                   f"z >= min_altitude_m)")
         if len(cyl):
-            gap = np.hypot(cyl[:, 0] - p[0], cyl[:, 1] - p[1]) - cyl[:, 2]
+            gap = surface_gap_m(p[None], cyl)[0]
             j = int(np.argmin(gap))
             if gap[j] < 0:
                 _fail(source, f'"{key}"', f"{p.tolist()} lies inside cylinder {j}")
@@ -428,11 +429,8 @@ def _place_endpoints(cyl: np.ndarray, arena: ArenaConfig, rng: np.random.Generat
     if cyl.shape[0] == 0:
         return starts[0], goals[0], cyl
 
-    def offending(points: np.ndarray) -> np.ndarray:                  # (T, K)
-        gap = np.hypot(*(points[:, None, :2] - cyl[None, :, :2]).transpose(2, 0, 1)) - cyl[:, 2]
-        return gap < arena.endpoint_clearance_m
-
-    bad = offending(starts) | offending(goals)
+    clearance = arena.endpoint_clearance_m
+    bad = (surface_gap_m(starts, cyl) < clearance) | (surface_gap_m(goals, cyl) < clearance)   # (T, K)
     k = int(np.argmin(bad.sum(axis=1)))
     return starts[k], goals[k], cyl[~bad[k]]
 

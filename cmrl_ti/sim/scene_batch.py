@@ -7,12 +7,10 @@ index write, and the renderer and the collision check read the pool in place (no
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import torch
-
-from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from .scene import Scene

@@ -12,6 +12,7 @@ import torch
 
 from ..config import Config
 from . import dynamics
+from .endpoints import surface_gap_m_torch
 from .frames import rotation_matrices
 from .render import DepthRenderer
 from .scene_batch import SceneBatch
@@ -138,9 +139,10 @@ class World:
             if x_band_m is not None:
                 band = x_band_m[0] + (x_band_m[1] - x_band_m[0]) * u[..., 0]
                 pts = torch.cat([(side * band)[..., None], pts[..., 1:]], dim=-1)
-            gap = torch.cdist(pts[..., :2], cyl[..., :2]) - cyl[:, None, :, 2]        # (M, C, K)
-            gap = torch.where(valid[:, None, :], gap, torch.inf)
-            ok = gap.min(-1).values >= arena.endpoint_clearance_m if cyl.shape[1] else torch.ones(pts.shape[:2], dtype=torch.bool, device=self.device)
+            if cyl.shape[1]:
+                ok = surface_gap_m_torch(pts, cyl, valid).min(-1).values >= arena.endpoint_clearance_m  # (M, C)
+            else:
+                ok = torch.ones(pts.shape[:2], dtype=torch.bool, device=self.device)
             first = torch.argmax(ok.to(torch.int8), dim=1)
             chosen = pts[torch.arange(len(scene_ids), device=self.device), first]
             out.append(torch.where(ok.any(1, keepdim=True), chosen, fallback[scene_ids]))

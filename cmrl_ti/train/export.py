@@ -34,6 +34,7 @@ from ..agent.onnx import ONNX_FILE, ControllerGraph, OnnxPolicy
 from ..config import Config
 from ..config.io import save_yaml
 from ..represent.encoder import FrozenEncoder
+
 ONNX_TOLERANCE = 1e-4
 FILES = ("encoder/encoder.pt", "encoder/encoder.json", "actor.pt", "actor.json", ONNX_FILE, "config.yaml",
          "curve.csv")
@@ -68,7 +69,7 @@ def machine() -> dict[str, Any]:
 def record_inputs(cfg: Config, encoder: FrozenEncoder, actor: Actor, steps: int = 40, flights: int = 4,
                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Depth (T, B, H, W) and state (T, B, 14) of ``flights`` nominal flights under the policy itself."""
-    from ..evaluate.protocol import plan_for_scene
+    from ..sim.plans import plan_for_scene
     from ..sim.scene import generate_scene
     from ..sim.scene_batch import pack_scenes
     from ..sim.world import World

@@ -16,10 +16,10 @@ from typing import Any
 
 import torch
 
-from ..config import Config
-from ..agent.manifest import check_camera, read_manifest
-from ..represent.encoder import FrozenEncoder
 from ..agent.actor import Actor
+from ..agent.manifest import check_camera, read_manifest
+from ..config import Config
+from ..represent.encoder import FrozenEncoder
 from .export import export_policy
 
 

@@ -34,12 +34,12 @@ from typing import Any
 
 import torch
 
+from ..agent.actor import Actor, ActorPolicy
 from ..config import Config
 from ..config.io import save_yaml, to_dict
 from ..fileio import atomic_write_text
 from ..represent.encoder import VARIANTS, FrozenEncoder
 from . import distributed
-from ..agent.actor import Actor, ActorPolicy
 
 STAGES = ("initial", "collect", "represent", "final", "export")
 TRAINED_VARIANTS = ("vanilla", "carl", "merl", "cmrl")

@@ -28,14 +28,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..agent.actor import Actor, ActorPolicy
 from ..config import Config
+from ..config.train import PolicyStageConfig
 from ..fileio import atomic_save, load_checkpoint
 from ..represent.encoder import FrozenEncoder
 from ..sim.scene_batch import SceneBatch
 from ..task.vec_env import CmrlVecEnv
-from ..agent.actor import Actor, ActorPolicy
 from .curves import CURVE, write_curve
-from ..config.train import PolicyStageConfig
 
 CHECKPOINT = "checkpoint.pt"
 BEST_DIR = "best"
