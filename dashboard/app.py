@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from cmrl_ti.config import SCENE_PRESETS, Config, scene_preset
+from cmrl_ti.sim.frames import euler_to_wxyz
 from cmrl_ti.viz import depth_to_rgb
 
 from .live import LiveSim, Settings
@@ -73,12 +74,17 @@ def speed_colors(speed: np.ndarray) -> np.ndarray:
     return _SPEED_LUT[idx]
 
 
-def _quat_from_euler(euler: np.ndarray) -> np.ndarray:
-    """(N, 3) roll, pitch, yaw (R = Rz Ry Rx) -> (N, 4) w, x, y, z."""
-    from scipy.spatial.transform import Rotation
-
-    q = Rotation.from_euler("ZYX", euler[:, ::-1]).as_quat()
-    return q[:, [3, 0, 1, 2]]
+def trail_segments(trails) -> tuple[np.ndarray, np.ndarray] | None:
+    """Trails (each a sequence of ``(position (3,), speed)``) -> line segments (S, 2, 3) and their speed colours
+    (S, 2, 3) uint8, or None when no trail has two points."""
+    segs, cols = [], []
+    for trail in trails:
+        if len(trail) >= 2:
+            p = np.array([t[0] for t in trail])
+            v = np.array([t[1] for t in trail])
+            segs.append(np.stack([p[:-1], p[1:]], 1))
+            cols.append(np.repeat(speed_colors(v[1:])[:, None], 2, 1))
+    return (np.concatenate(segs), np.concatenate(cols)) if segs else None
 
 
 def _cylinder_mesh(segments: int = 24) -> tuple[np.ndarray, np.ndarray]:
@@ -228,7 +234,7 @@ class Dashboard:
     def _draw_drones(self, full: bool = False) -> None:
         st, s, sim = self.sim.state(), self.server.scene, self.sim
         n = len(st["pos"])
-        wxyz = _quat_from_euler(st["euler"])
+        wxyz = euler_to_wxyz(st["euler"])
         s.add_batched_axes("/drones", batched_wxyzs=wxyz, batched_positions=st["pos"], axes_length=0.6,
                            axes_radius=0.04)
         ends = np.concatenate([st["start"], st["goal"]])
@@ -236,15 +242,9 @@ class Dashboard:
             s.add_point_cloud("/starts", st["start"], colors=(40, 200, 40), point_size=0.3, point_shape="circle")
             s.add_point_cloud("/goals", st["goal"], colors=(230, 40, 40), point_size=0.3, point_shape="circle")
             self._ends = ends
-        segs, cols = [], []
-        for trail in sim.trails:
-            if len(trail) >= 2:
-                p = np.array([t[0] for t in trail])
-                v = np.array([t[1] for t in trail])
-                segs.append(np.stack([p[:-1], p[1:]], 1))
-                cols.append(np.repeat(speed_colors(v[1:])[:, None], 2, 1))
-        if segs:
-            s.add_line_segments("/trails", np.concatenate(segs), np.concatenate(cols), thickness=0.06)
+        segs = trail_segments(sim.trails)
+        if segs is not None:
+            s.add_line_segments("/trails", *segs, thickness=0.06)
         sel = min(sim.selected, n - 1)
         cam = self.cfg.camera
         self.frustum = s.add_camera_frustum(

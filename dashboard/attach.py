@@ -63,10 +63,11 @@ class AttachView:
         import cv2
 
         from cmrl_ti.deploy.messages import depth_mm_array
+        from cmrl_ti.sim.frames import depth_from_mm, euler_to_wxyz
         from cmrl_ti.sim.scene import Scene
         from cmrl_ti.viz import depth_to_rgb
 
-        from .app import _quat_from_euler, add_cylinders, speed_colors
+        from .app import add_cylinders, trail_segments
 
         with self.lock:
             lat = dict(self.latest)
@@ -87,18 +88,16 @@ class AttachView:
             p = np.array(o.pos_m)
             if not self.trail or np.linalg.norm(p - self.trail[-1][0]) > 0.05:
                 self.trail.append((p, float(np.linalg.norm(o.vel_mps))))
-            s.add_batched_axes("/vehicle", _quat_from_euler(np.array([o.euler_rad])), p[None], axes_length=0.6,
+            s.add_batched_axes("/vehicle", euler_to_wxyz(np.array([o.euler_rad])), p[None], axes_length=0.6,
                                axes_radius=0.04)
-            if len(self.trail) >= 2:
-                pts = np.array([t[0] for t in self.trail])
-                v = np.array([t[1] for t in self.trail])
-                s.add_line_segments("/trail", np.stack([pts[:-1], pts[1:]], 1),
-                                    np.repeat(speed_colors(v[1:])[:, None], 2, 1), thickness=0.06)
+            segs = trail_segments([self.trail])
+            if segs is not None:
+                s.add_line_segments("/trail", *segs, thickness=0.06)
         if lat["goal"] is not None:
             s.add_point_cloud("/goal", np.array([lat["goal"].pos_m]), colors=(230, 40, 40), point_size=0.45,
                               point_shape="circle")
         if lat["depth"] is not None:
-            d = depth_mm_array(lat["depth"]).astype(np.float32) * 1e-3
+            d = depth_from_mm(depth_mm_array(lat["depth"]))
             self.g_depth.image = cv2.resize(depth_to_rgb(d, self.cfg.camera.max_range_m), (160, 160),
                                             interpolation=cv2.INTER_NEAREST)
         lines = [status[k] for k in sorted(status)] or [f"waiting for `cmrl/{self.vehicle}/status/*`"]

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from ..sim.frames import depth_to_mm
 from . import messages, ned
 
 DEPTH_TYPE = "sensor_msgs/msg/Image"
@@ -62,9 +63,7 @@ def image_to_mm(msg: Any) -> np.ndarray:
     rows = data[: h * step].reshape(h, step)[:, : w * itemsize]
     order = ">" if msg.is_bigendian else "<"
     if enc == "32FC1":
-        m = np.ascontiguousarray(rows).view(f"{order}f4").reshape(h, w).astype(np.float64)
-        ok = np.isfinite(m) & (m > 0)
-        return np.where(ok, np.clip(np.round(m * 1e3), 0, 65535), 0).astype(np.uint16)
+        return depth_to_mm(np.ascontiguousarray(rows).view(f"{order}f4").reshape(h, w))
     return np.ascontiguousarray(rows).view(f"{order}u2").reshape(h, w).astype(np.uint16)
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..config import CameraConfig
+from ..sim.frames import depth_from_mm
 
 
 def adapt_depth_mm(depth_mm: np.ndarray, camera: CameraConfig) -> np.ndarray:
@@ -26,7 +27,7 @@ def adapt_depth_mm(depth_mm: np.ndarray, camera: CameraConfig) -> np.ndarray:
     mm = np.asarray(depth_mm)
     if mm.ndim != 2 or mm.shape[0] < 1 or mm.shape[1] < 1:
         raise ValueError(f"depth must be a 2-D image, got shape {mm.shape}")
-    depth = mm.astype(np.float32) * 1e-3
+    depth = depth_from_mm(mm)
     valid = depth > 0
     depth = np.where(valid, np.minimum(depth, camera.max_range_m), 0.0).astype(np.float32)
     h, w = depth.shape

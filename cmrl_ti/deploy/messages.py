@@ -17,6 +17,8 @@ from typing import Any
 import msgspec
 import numpy as np
 
+from ..sim.frames import depth_to_mm
+
 PROTOCOL_VERSION = 1
 MAX_IMAGE_SIDE_PX = 4096
 MAX_POSITION_M = 1e4
@@ -192,8 +194,7 @@ def decode(kind: str, payload: bytes) -> Any:
 
 def depth_frame(depth_m: np.ndarray, seq: int, stamp_ns: int) -> DepthFrame:
     """A depth frame message from metres (H, W); NaN / non-positive -> 0 (no reading), clipped to 65.535 m."""
-    d = np.nan_to_num(np.asarray(depth_m, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    mm = np.clip(np.round(d * 1000.0), 0, 65535).astype("<u2")
+    mm = depth_to_mm(depth_m).astype("<u2")
     return DepthFrame(header(seq, stamp_ns), int(mm.shape[1]), int(mm.shape[0]), mm.tobytes())
 
 

@@ -27,28 +27,11 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from ..fileio import atomic_write, atomic_write_text
+from ..fileio import atomic_write, atomic_write_text, sha256_file
+from ..sim.frames import depth_from_mm, depth_to_mm
 
 DATASET_FORMAT = "cmrl-dataset/1"
 MANIFEST = "manifest.json"
-MM_PER_M = 1000.0
-
-
-def to_mm(depth_m: np.ndarray) -> np.ndarray:
-    """Metres -> uint16 millimetres (invalid and negative -> 0, capped at 65.535 m)."""
-    d = np.nan_to_num(np.asarray(depth_m, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-    return np.clip(np.rint(d * MM_PER_M), 0, np.iinfo(np.uint16).max).astype(np.uint16)
-
-
-def to_m(depth_mm: np.ndarray) -> np.ndarray:
-    """uint16 millimetres -> float32 metres."""
-    return np.asarray(depth_mm, np.float32) / MM_PER_M
-
-
-def _sha256(path: Path) -> str:
-    from ..fileio import sha256_file
-
-    return sha256_file(path)
 
 
 @dataclass
@@ -106,7 +89,7 @@ class DatasetWriter:
         t = len(raw_m)
         done = np.zeros(t, bool)
         done[-1] = True
-        self._buffer.append({"raw_mm": to_mm(raw_m), "ca_mm": to_mm(ca_m), "state": np.asarray(state, np.float32),
+        self._buffer.append({"raw_mm": depth_to_mm(raw_m), "ca_mm": depth_to_mm(ca_m), "state": np.asarray(state, np.float32),
                              "action": np.asarray(action, np.float32), "done": done,
                              "episode": np.full(t, self._next_episode, np.int64),
                              "step": np.arange(t, dtype=np.int32), "scene_seed": np.full(t, scene_seed, np.int64)})
@@ -124,7 +107,7 @@ class DatasetWriter:
         path = self.out_dir / name
         atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
         self.manifest["shards"].append({"file": name, "frames": int(len(arrays["step"])),
-                                        "episodes": len(self._buffer), "sha256": _sha256(path)})
+                                        "episodes": len(self._buffer), "sha256": sha256_file(path)})
         self.manifest["frames"] += int(len(arrays["step"]))
         self.manifest["episodes"] += len(self._buffer)
         self._buffer, self._buffered = [], 0
@@ -161,12 +144,12 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> DepthDataset:
     parts = []
     for shard in manifest["shards"]:
         f = folder / shard["file"]
-        if verify and (not f.is_file() or _sha256(f) != shard["sha256"]):
+        if verify and (not f.is_file() or sha256_file(f) != shard["sha256"]):
             raise ValueError(f"{f}: missing or fails its sha256 check (truncated or modified shard)")
         with np.load(f) as z:
             parts.append({k: z[k] for k in z.files})
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    return DepthDataset(raw_m=to_m(cat["raw_mm"]), ca_m=to_m(cat["ca_mm"]), state=cat["state"],
+    return DepthDataset(raw_m=depth_from_mm(cat["raw_mm"]), ca_m=depth_from_mm(cat["ca_mm"]), state=cat["state"],
                         action=cat["action"], done=cat["done"], episode=cat["episode"], step=cat["step"],
                         scene_seed=cat["scene_seed"], manifest=manifest)
 

@@ -28,12 +28,12 @@ from typing import Any, Iterator
 
 import numpy as np
 import torch
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch.utils.tensorboard import SummaryWriter
 
 from ..config import MemoryConfig, VAEConfig
 from ..config.io import to_dict
 from ..fileio import atomic_save, load_checkpoint, sha256_file
+from ..progress import progress_bar
 from .checkpoint import with_hash
 from .memory import MEMORY_FORMAT, Memory, load_memory, memory_loss
 from .vae import VAE, VAE_FORMAT, load_vae, normalize_depth, vae_loss
@@ -201,10 +201,6 @@ def _seeded(seed: int, device: torch.device) -> Iterator[torch.Generator]:
         yield torch.Generator().manual_seed(seed)
 
 
-def _progress(enabled: bool) -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TextColumn("{task.fields[info]}"), disable=not enabled)
-
 
 def _idx(episode: np.ndarray, ids: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.flatnonzero(np.isin(episode, ids)))
@@ -338,7 +334,7 @@ def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_
             **(meta_extra or {})}
     best: dict[str, Any] = {"loss": float("inf"), "epoch": -1}
     stopped_by = "max_epochs"
-    with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, _progress(progress) as bar:
+    with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, progress_bar(progress) as bar:
         vae = VAE(h, w, cfg.latent_dim)
         if init_state_dict is not None:
             vae.load_state_dict(init_state_dict)
@@ -505,7 +501,7 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
             "max_range_m": float(max_range_m), "vae_sha256": sha256_file(vae_path), "vae_meta": vmeta}
     best: dict[str, Any] = {"loss": float("inf"), "epoch": -1, "past": float("nan"), "now": float("nan")}
     stopped_by = "max_epochs"
-    with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, _progress(progress) as bar:
+    with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, progress_bar(progress) as bar:
         model = Memory(vae.latent_dim, cfg.hidden_dim)
         if init_state_dict is not None:
             model.load_state_dict(init_state_dict)

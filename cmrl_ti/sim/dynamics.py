@@ -27,6 +27,8 @@ The state is left at the end of the substep where the first event happened.
 # No `from __future__ import annotations`: Taichi reads kernel annotations as live objects.
 import taichi as ti
 
+from .ti_funcs import wrap_angle
+
 EVENT_NONE = 0
 EVENT_COLLISION = 1
 EVENT_EXCEED = 2
@@ -35,10 +37,6 @@ EVENT_DIVERGED = 4
 EVENT_NAMES = {EVENT_NONE: "none", EVENT_COLLISION: "collision", EVENT_EXCEED: "exceed",
                EVENT_ARRIVE: "arrive", EVENT_DIVERGED: "diverged"}
 
-
-@ti.func
-def _wrap(a):
-    return a - 6.283185307179586 * ti.floor((a + 3.141592653589793) / 6.283185307179586)
 
 
 @ti.func
@@ -112,7 +110,7 @@ def step_kernel(
             vy += cy * h + day * k1
             vz += cz * h + daz * k1
             ax, ay, az = cx + dax * q, cy + day * q, cz + daz * q
-            yaw = _wrap(yaw + cmd[e, 3] * h)
+            yaw = wrap_angle(yaw + cmd[e, 3] * h)
             traj[e, k + 1, 0], traj[e, k + 1, 1], traj[e, k + 1, 2] = px, py, pz
             traj[e, k + 1, 3], traj[e, k + 1, 4], traj[e, k + 1, 5] = vx, vy, vz
             traj[e, k + 1, 6], traj[e, k + 1, 7], traj[e, k + 1, 8] = ax, ay, az
@@ -188,7 +186,7 @@ def step_kernel(
             elapsed = dt_sub * ti.cast(ti.max(kend, 1), ti.f32)
             droll = (roll1 - euler_rad[e, 0]) / elapsed
             dpitch = (pitch1 - euler_rad[e, 1]) / elapsed
-            dyaw = _wrap(yaw1 - yaw0) / elapsed
+            dyaw = wrap_angle(yaw1 - yaw0) / elapsed
             sr, cr = ti.sin(roll1), ti.cos(roll1)
             sp, cp = ti.sin(pitch1), ti.cos(pitch1)
             omega_b[e, 0] = droll - dyaw * sp

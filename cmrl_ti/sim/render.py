@@ -24,13 +24,13 @@ its current depth.
 """
 
 # No `from __future__ import annotations` here: Taichi reads kernel annotations as live objects.
-import math
 
 import taichi as ti
 import torch
 
 from ..config import CameraConfig
 from .scene_batch import SceneBatch
+from .ti_funcs import wrap_angle
 
 _VIS_FIELDS = 5  # per visible cylinder: [cx_rel_m, cy_rel_m, radius_m, near_key_m, centre_dist_sq_m2]
 _FOOTPRINT_RADIUS_PX = 0.70711  # half the pixel diagonal
@@ -48,10 +48,6 @@ def camera_rotation(roll, pitch, yaw):
         [-sp, cp * sr, cp * cr],
     ])
 
-
-@ti.func
-def _wrap_angle(a):
-    return a - 2.0 * math.pi * ti.floor((a + math.pi) / (2.0 * math.pi))
 
 
 @ti.kernel
@@ -85,7 +81,7 @@ def _cull_kernel(
             dc = ti.Vector([1.0, (cx - ju * width) / fx, (cy - iv * height) / fx])
             dw = R @ dc
             h = ti.sqrt(dw[0] * dw[0] + dw[1] * dw[1]) + 1e-6
-            az_bound = ti.max(az_bound, ti.abs(_wrap_angle(ti.atan2(dw[1], dw[0]) - yaw)))
+            az_bound = ti.max(az_bound, ti.abs(wrap_angle(ti.atan2(dw[1], dw[0]) - yaw)))
             ratio_bound = ti.max(ratio_bound, dc.norm() / h)
             norm_bound = ti.max(norm_bound, dc.norm())
         ratio_bound *= 1.25
@@ -106,7 +102,7 @@ def _cull_kernel(
             visible = key <= max_range * norm_bound
             if visible and dist > r + m:
                 half = ti.asin(ti.min((r + m) / dist, 1.0))
-                visible = ti.abs(_wrap_angle(ti.atan2(dy, dx) - yaw)) - half <= az_bound + 0.05
+                visible = ti.abs(wrap_angle(ti.atan2(dy, dx) - yaw)) - half <= az_bound + 0.05
             if visible:
                 # Insertion into the front-to-back list; when full, the farthest entry drops out.
                 pos = n

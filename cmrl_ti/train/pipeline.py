@@ -38,6 +38,7 @@ from ..agent.actor import Actor, ActorPolicy
 from ..config import Config
 from ..config.io import save_yaml, to_dict
 from ..fileio import atomic_write_text
+from ..progress import progress_bar
 from ..represent.encoder import VARIANTS, FrozenEncoder
 from . import distributed
 
@@ -239,7 +240,7 @@ class Pipeline:
                              seed=self.cfg.seed, eval_plan=self.eval_plan, curve_path=curve_path)
         if trainer.iteration:
             self.log(f"{label}: resuming from iteration {trainer.iteration}")
-        with _progress(self.progress) as bar:
+        with progress_bar(self.progress) as bar:
             task = bar.add_task(label, total=stage_cfg.max_iterations, completed=trainer.iteration, info="")
 
             def show(i) -> None:
@@ -305,7 +306,7 @@ class Pipeline:
             writer = DatasetWriter(folder / "data", manifest_extra={
                 "camera": camera_signature(cfg.camera), "config": to_dict(cfg), "policy": "initial",
                 "collect": {"envs": world.num_envs, "seed": cfg.seed, "preset": cfg.scene.preset}})
-            with _progress(self.progress) as bar:
+            with progress_bar(self.progress) as bar:
                 task = bar.add_task("stage 2/5 collect", total=tc.collect_episodes, info="episodes")
                 manifest = collect(world, self.initial_policy(), ca, episodes=tc.collect_episodes, writer=writer,
                                    progress=lambda k: bar.advance(task, k), coverage=tc.coverage, seed=cfg.seed + 2)
@@ -431,16 +432,3 @@ def _prepare(folder: Path, redo: bool) -> dict[str, Any] | None:
         shutil.rmtree(folder)
     return read_stage(folder)
 
-
-def _progress(enabled: bool):
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[info]}"), disable=not enabled)

@@ -33,6 +33,7 @@ from ..config import Config
 from ..config.train import PolicyStageConfig
 from ..fileio import atomic_save, load_checkpoint
 from ..represent.encoder import FrozenEncoder
+from ..runtime import seed_everything
 from ..sim.scene_batch import SceneBatch
 from ..task.vec_env import CmrlVecEnv
 from .curves import CURVE, write_curve
@@ -54,12 +55,6 @@ class IterationInfo:
     train_success: float | None
     eval_success: float | None
 
-
-def seed_everything(seed: int) -> None:
-    """Seed Python, NumPy and torch (CPU and CUDA)."""
-    random.seed(seed)
-    np.random.seed(seed % 2 ** 32)
-    torch.manual_seed(seed)
 
 
 def select_best(curve: list[dict[str, Any]]) -> int | None:
