@@ -274,9 +274,10 @@ class Dashboard:
             self.g_actions.data = (x, *(a[:, i].astype(np.float64) for i in range(4)))
             self.g_speed_plot.data = (x, np.array(sim.speeds, np.float64))
         c = sim.counters
-        rate = c.success / c.flights if c.flights else 0.0
-        self.g_counts.content = (f"**flights** {c.flights} · **success** {c.success} ({rate:.0%}) · **collisions** "
-                                 f"{c.collision} · **timeouts** {c.timeout} · other {c.other}  \n"
+        rate = c.arrive / c.flights if c.flights else 0.0
+        self.g_counts.content = (f"**flights** {c.flights} · **success** {c.arrive} ({rate:.0%}) · **collisions** "
+                                 f"{c.collision} · **timeouts** {c.timeout} · exceed {c.exceed} · diverged "
+                                 f"{c.diverged}  \n"
                                  f"sim time {sim.sim_time_s:.1f} s · {self.measured_hz:.0f} Hz display")
 
     # ------------------------------------------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 :class:`LiveSim` owns a :class:`~cmrl_ti.sim.world.World` with ``drones`` environments in one generated scene
 and steps it with any policy :func:`cmrl_ti.agent.loading.load_policy` accepts (the evaluation code path). A drone
-whose flight ends is counted (success, collision, timeout, other) and restarts from new random endpoints in
+whose flight ends is counted by outcome and restarts from new random endpoints in
 the same scene. It keeps per-drone trails (positions and speeds) and, for one selected drone, histories of
 the action and speed, plus on request the images of the panels: raw depth, CA target, the VAE's
 reconstruction, and the LSTM's reconstructions of ``t - T`` and ``t`` through the frozen decoder.
@@ -21,11 +21,10 @@ import torch
 
 from cmrl_ti.agent.loading import load_policy
 from cmrl_ti.config import Config
-from cmrl_ti.sim import dynamics
 from cmrl_ti.sim.scene import Scene, generate_scene
 from cmrl_ti.sim.scene_batch import pack_scenes
 from cmrl_ti.sim.world import World
-from cmrl_ti.task import navigation
+from cmrl_ti.task import rollout
 
 TRAIL_POINTS = 300
 HISTORY = 200
@@ -33,13 +32,14 @@ HISTORY = 200
 
 @dataclass
 class Counters:
-    """Finished flights since the last reset, by outcome."""
+    """Finished flights since the last reset, by outcome (:data:`cmrl_ti.task.rollout.OUTCOMES`)."""
 
     flights: int = 0
-    success: int = 0
+    arrive: int = 0
     collision: int = 0
+    exceed: int = 0
     timeout: int = 0
-    other: int = 0
+    diverged: int = 0
 
 
 @dataclass
@@ -110,34 +110,24 @@ class LiveSim:
     def step(self) -> None:
         """One control step (0.1 s of simulated time) of every drone, with restarts of finished flights."""
         w = self.world
-        depth = w.render()
-        self._depth = depth.clone()
-        state = navigation.observation(w, self.cfg.reward)
-        actions = self.policy(depth, state)
-        event = w.step(actions)
+        st = rollout.step(w, self.policy)
+        self._depth = st.depth_m.clone()
+        actions = st.actions
         self.steps += 1
         self.total_steps += 1
         self.sim_time_s += self.cfg.dynamics.dt_s
         sel = self.selected
         self.actions.append(actions[sel].detach().cpu().numpy().copy())
         self.speeds.append(float(w.vel_w[sel].norm()))
-        timeout = self.steps >= self.cfg.max_episode_steps
-        done = (event != dynamics.EVENT_NONE) | timeout
+        code = rollout.classify(st.event, self.steps >= self.cfg.max_episode_steps)
+        done = code != rollout.FLYING
         self._record()
         if bool(done.any()):
             ids = done.nonzero().flatten()
-            for i in ids.tolist():
-                ev = int(event[i])
-                c = self.counters
+            c = self.counters
+            for i, name in zip(ids.tolist(), rollout.outcome_names(code[ids])):
                 c.flights += 1
-                if ev == dynamics.EVENT_ARRIVE:
-                    c.success += 1
-                elif ev == dynamics.EVENT_COLLISION:
-                    c.collision += 1
-                elif ev == dynamics.EVENT_NONE:
-                    c.timeout += 1
-                else:
-                    c.other += 1
+                setattr(c, name, getattr(c, name) + 1)
                 self.trails[i].clear()
             w.reset(ids, scene_ids=torch.zeros(len(ids), dtype=torch.long))
             self.steps[ids] = 0
@@ -149,7 +139,6 @@ class LiveSim:
     def panels(self) -> Panels:
         """The selected drone's images (see :class:`Panels`)."""
         from cmrl_ti.represent.collision_aware import collision_aware
-        from cmrl_ti.represent.vae import normalize_depth
 
         sel = self.selected
         raw = self._depth[sel:sel + 1]
@@ -159,18 +148,12 @@ class LiveSim:
         if enc is None:
             out.notes.append("no encoder: the reactive baseline reads the raw depth")
             return out
-        r = enc.max_range_m
-        with torch.inference_mode():
-            x = normalize_depth(raw.to(enc.device), r).unsqueeze(1)
-            mu = enc.vae.encode_mu(x.contiguous(memory_format=torch.channels_last))
-            out.vae_m = enc.vae.decode(mu)[0, 0].cpu().numpy() * r
-            state = getattr(enc, "_state", None)
-            if enc.memory is not None and state is not None and state[0].shape[1] > sel:
-                z_past, z_now = enc.memory.head(state[0][0, sel:sel + 1]).split(enc.memory.latent_dim, dim=-1)
-                out.past_m = enc.vae.decode(z_past)[0, 0].cpu().numpy() * r
-                out.now_m = enc.vae.decode(z_now)[0, 0].cpu().numpy() * r
-            elif enc.memory is None:
-                out.notes.append("no memory: this variant has no LSTM")
+        rec = enc.reconstruct(raw, torch.tensor([sel]))
+        out.vae_m = rec["vae_m"][0].cpu().numpy()
+        if "past_m" in rec:
+            out.past_m, out.now_m = rec["past_m"][0].cpu().numpy(), rec["now_m"][0].cpu().numpy()
+        elif enc.memory is None:
+            out.notes.append("no memory: this variant has no LSTM")
         return out
 
     def state(self) -> dict[str, np.ndarray]:

@@ -113,7 +113,7 @@ def test_vec_env_resets_inside_step_and_reports_outcomes(rt):
     assert rew[0].item() == -10.0
     assert extras["time_outs"].tolist() == [0.0, 0.0, 0.0]
     assert extras["log"]["Episode/collision_rate"].tolist() == [1.0]
-    assert extras["log"]["Episode/success_rate"].tolist() == [0.0]
+    assert extras["log"]["Episode/arrive_rate"].tolist() == [0.0]
     # Auto-reset: env 0 is back at the start with zero velocity and a fresh episode counter.
     assert env.world.pos_w[0].tolist() == pytest.approx([0.0, 1.0, 3.0])
     assert env.episode_length_buf[0].item() == 0

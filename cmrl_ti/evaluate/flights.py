@@ -16,11 +16,8 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from ..sim import dynamics
 from ..sim.world import World
-from ..task import navigation
-
-OUTCOME_TIMEOUT = "timeout"
+from ..task import rollout
 
 
 @dataclass
@@ -28,7 +25,7 @@ class FlightRecord:
     """One episode per environment. Arrays have shape (N,) unless noted.
 
     Attributes:
-        outcome: ``arrive``, ``collision``, ``exceed``, ``diverged`` or ``timeout``.
+        outcome: One of :data:`cmrl_ti.task.rollout.OUTCOMES`.
         steps: Control steps flown.
         time_s: Flight time.
         path_m: Distance flown.
@@ -53,7 +50,7 @@ class FlightRecord:
     @property
     def success(self) -> np.ndarray:
         """Reached the goal without collision. Shape: (N,), bool."""
-        return np.array([o == "arrive" for o in self.outcome])
+        return np.array([o == rollout.OUTCOMES[rollout.ARRIVE] for o in self.outcome])
 
     @property
     def mean_speed_mps(self) -> np.ndarray:
@@ -86,7 +83,7 @@ def fly(world: World, policy: Callable[[torch.Tensor, torch.Tensor], torch.Tenso
         policy.reset(torch.ones(n, dtype=torch.bool, device=world.device))
     start, goal = world.start_w.cpu().numpy().copy(), world.goal_w.cpu().numpy().copy()
     scenes = world.env_scene.cpu().numpy().copy()
-    outcome = [OUTCOME_TIMEOUT] * n
+    outcome = [rollout.OUTCOMES[rollout.TIMEOUT]] * n
     steps = np.full(n, limit, np.int64)
     path = np.zeros(n, np.float32)
     end_dist = np.zeros(n, np.float32)
@@ -96,10 +93,7 @@ def fly(world: World, policy: Callable[[torch.Tensor, torch.Tensor], torch.Tenso
     flying = torch.ones(n, dtype=torch.bool, device=world.device)
     prev_acc = world.acc_w.clone()
     for t in range(1, limit + 1):
-        depth = world.render()
-        state = navigation.observation(world, cfg.reward)
-        actions = torch.where(flying[:, None], policy(depth, state), torch.zeros_like(state[:, :4]))
-        event = world.step(actions)
+        event = rollout.step(world, policy, active=flying).event
         jerk.index_add_(0, rows[flying], (world.acc_w - prev_acc).norm(dim=-1)[flying])
         prev_acc = world.acc_w.clone()
         for e, (positions, speeds) in recorded.items():
@@ -107,15 +101,15 @@ def fly(world: World, policy: Callable[[torch.Tensor, torch.Tensor], torch.Tenso
                 r = int((rows == e).nonzero()[0])
                 positions.append(world.pos_w[r].cpu().numpy().copy())
                 speeds.append(float(world.vel_w[r].norm()))
-        ended = flying & (event != dynamics.EVENT_NONE)
+        code = rollout.classify(event)
+        ended = flying & (code != rollout.FLYING)
         if bool(ended.any()):
             idx = ended.nonzero().flatten()
             ids = rows[idx].cpu().numpy()
-            ev = event[idx].cpu().numpy()
             path[ids] = world.path_m[idx].cpu().numpy()
             end_dist[ids] = (world.goal_w[idx] - world.pos_w[idx]).norm(dim=-1).cpu().numpy()
-            for i, code in zip(ids.tolist(), ev.tolist()):
-                outcome[i] = dynamics.EVENT_NAMES[code]
+            for i, name in zip(ids.tolist(), rollout.outcome_names(code[idx])):
+                outcome[i] = name
                 steps[i] = t
             flying &= ~ended
             if progress is not None:

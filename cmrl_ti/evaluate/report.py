@@ -22,6 +22,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from ..fileio import atomic_write, atomic_write_text
+from ..task.rollout import OUTCOMES
 
 RESULTS_FORMAT = "cmrl-results/1"
 """Value of the ``"format"`` key of results.json."""
@@ -34,8 +35,6 @@ FLIGHT_COLUMNS: tuple[str, ...] = (
 )
 """Columns of flights.csv, in order (one row per flight per policy)."""
 
-OUTCOMES: tuple[str, ...] = ("arrive", "collision", "exceed", "timeout", "diverged")
-"""Values of the ``outcome`` column; ``success`` is ``outcome == "arrive"``."""
 
 PRESET_DISPLAY_NAMES: dict[str, str] = {
     "ultra-small": "Ultra-small", "small": "Small", "medium": "Medium", "large": "Large",

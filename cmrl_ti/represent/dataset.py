@@ -206,8 +206,7 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
             policy's own flights only. The returned manifest counts the kinds under ``"kinds"``.
         seed: Seed of the kinds' order and of the action noise.
     """
-    from ..sim import dynamics
-    from ..task import navigation
+    from ..task import rollout
 
     cfg = world.cfg
     n = world.num_envs
@@ -226,25 +225,25 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
     kind_counts = {k: 0 for k in EPISODE_KINDS}
     buffers: list[dict[str, list]] = [{"raw": [], "ca": [], "state": [], "action": []} for _ in range(n)]
     recorded = 0
-    while recorded < episodes:
-        depth = world.render()
-        state = navigation.observation(world, cfg.reward)
-        actions = torch.where(active[:, None], policy(depth, state), torch.zeros_like(state[:, :4]))
+
+    def explore(actions: torch.Tensor) -> torch.Tensor:
         if noise_std > 0 and bool(noisy.any()):
             eps = torch.randn(actions.shape, generator=noise_gen, device=world.device) * noise_std
             actions = torch.where(noisy[:, None], (actions + eps).clamp(-1.0, 1.0), actions)
-        ca_m = ca(depth)
-        raw_np, ca_np = depth.cpu().numpy(), ca_m.cpu().numpy()
-        st_np, act_np = state.cpu().numpy(), actions.detach().cpu().numpy()
+        return actions
+
+    while recorded < episodes:
+        st = rollout.step(world, policy, active=active, perturb=explore)
+        raw_np, ca_np = st.depth_m.cpu().numpy(), ca(st.depth_m).cpu().numpy()
+        st_np, act_np = st.state.cpu().numpy(), st.actions.detach().cpu().numpy()
         for e in active.nonzero().flatten().tolist():
             b = buffers[e]
             b["raw"].append(raw_np[e].copy())
             b["ca"].append(ca_np[e].copy())
             b["state"].append(st_np[e].copy())
             b["action"].append(act_np[e].copy())
-        event = world.step(actions)
         lengths = torch.tensor([len(b["raw"]) for b in buffers], device=world.device)
-        ended = active & ((event != dynamics.EVENT_NONE) | (lengths >= limit))
+        ended = active & (rollout.classify(st.event, lengths >= limit) != rollout.FLYING)
         ids = ended.nonzero().flatten()
         for e in ids.tolist():
             b = buffers[e]

@@ -154,6 +154,25 @@ class FrozenEncoder:
                 feats, self._state = self.memory.step(mu, state)
         return feats.clone()  # outside inference mode: a normal tensor that autograd code may use
 
+    def reconstruct(self, depth_m: torch.Tensor, env_ids: torch.Tensor) -> dict[str, torch.Tensor]:
+        """What the frozen decoder makes of what the encoder holds, for the environments ``env_ids`` (B,).
+
+        ``vae_m``: the VAE's reconstruction of ``depth_m`` (B, H, W) (the frames of those environments); with an
+        LSTM whose state covers them, also ``past_m`` and ``now_m``, its reconstructions of the frames at
+        ``t - T`` and ``t`` from the current state (the step just taken). All (B, H, W) metres. Changes no state.
+        """
+        r = self.max_range_m
+        with torch.inference_mode():
+            x = normalize_depth(depth_m.to(self.device), r).unsqueeze(1)
+            mu = self.vae.encode_mu(x.contiguous(memory_format=torch.channels_last))
+            out = {"vae_m": self.vae.decode(mu)[:, 0] * r}
+            ids = env_ids.to(self.device)
+            if self.memory is not None and self._state is not None and self._state[0].shape[1] > int(ids.max()):
+                z_past, z_now = self.memory.head(self._state[0][0, ids]).split(self.memory.latent_dim, dim=-1)
+                out["past_m"] = self.vae.decode(z_past)[:, 0] * r
+                out["now_m"] = self.vae.decode(z_now)[:, 0] * r
+        return out
+
     def reset(self, mask: torch.Tensor) -> None:
         """Zero the LSTM state of the environments where ``mask`` (N,) is True."""
         if self._state is not None:

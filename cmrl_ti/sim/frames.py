@@ -32,10 +32,11 @@ MM_PER_M = 1000.0
 
 
 def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
-    """Metres -> uint16 millimetres, rounded to nearest; NaN, infinite and non-positive -> 0, clipped at 65535."""
-    d = np.asarray(depth_m, np.float64)
-    d = np.where(np.isfinite(d) & (d > 0), d, 0.0)
-    return np.clip(np.rint(d * MM_PER_M), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+    """Metres -> uint16 millimetres, rounded to nearest in float32 (the renderer's precision, so a recorded
+    dataset is reproducible bit for bit); NaN, infinite and non-positive -> 0, clipped at 65535."""
+    d = np.asarray(depth_m, np.float32)
+    d = np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0))
+    return np.clip(np.rint(d * np.float32(MM_PER_M)), 0, np.iinfo(np.uint16).max).astype(np.uint16)
 
 
 def depth_from_mm(depth_mm: np.ndarray) -> np.ndarray:

@@ -4,7 +4,8 @@ Observations are a ``TensorDict`` with groups ``policy`` and ``critic`` (both ``
 ``obs_groups = {"actor": ["policy"], "critic": ["critic"]}`` in the runner configuration. The environment
 resets finished episodes inside :meth:`CmrlVecEnv.step` (rsl-rl never calls reset); ``extras["time_outs"]``
 marks truncations so PPO bootstraps them, and ``extras["log"]`` carries per-finished-episode outcomes that
-rsl-rl averages over an iteration (success, collision, exceed, timeout and divergence rates, mean speed).
+rsl-rl averages over an iteration (``Episode/<outcome>_rate`` for each of :data:`cmrl_ti.task.rollout.OUTCOMES`,
+and the mean speed).
 
 Depth features come from a pluggable extractor: ``features(depth_m, reset) -> (N, F)``, called once per step
 with the rendered depth and the mask of environments whose episode just restarted (so recurrent encoders can
@@ -25,7 +26,7 @@ from ..config.io import to_dict
 from ..sim import dynamics
 from ..sim.scene_batch import SceneBatch
 from ..sim.world import World
-from . import navigation
+from . import navigation, rollout
 
 
 class FeatureExtractor(Protocol):
@@ -65,9 +66,6 @@ def assemble_observation(state: torch.Tensor, features: torch.Tensor) -> torch.T
     return torch.nan_to_num(torch.cat([state, features], dim=-1), nan=0.0, posinf=0.0, neginf=0.0)
 
 
-OUTCOMES = ("success", "collision", "exceed", "timeout", "diverged")
-
-
 class CmrlVecEnv(VecEnv):
     """N navigation environments for rsl-rl.
 
@@ -90,7 +88,7 @@ class CmrlVecEnv(VecEnv):
         self.device = torch.device(device)
         self.features: FeatureExtractor = features or NoFeatures()
         self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
-        self.outcome_counts = {k: 0 for k in OUTCOMES}
+        self.outcome_counts = {k: 0 for k in rollout.OUTCOMES}
         """Episodes finished since construction, by outcome."""
         self.world.reset()
         self._obs = self._observe(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
@@ -126,20 +124,15 @@ class CmrlVecEnv(VecEnv):
         extras: dict = {"time_outs": (truncated | diverged).to(torch.float32), "log": {}}
         done_ids = dones.nonzero(as_tuple=False).squeeze(-1)
         if done_ids.numel() > 0:
-            extras["log"] = self._episode_log(event[done_ids], truncated[done_ids], done_ids)
+            extras["log"] = self._episode_log(rollout.classify(event[done_ids], truncated[done_ids]), done_ids)
             self.world.reset(done_ids)
             self.episode_length_buf[done_ids] = 0
         self._obs = self._observe(dones)
         return self._obs, rewards, dones.to(torch.long), extras
 
-    def _episode_log(self, event: torch.Tensor, truncated: torch.Tensor, ids: torch.Tensor) -> dict[str, torch.Tensor]:
-        outcome = {
-            "success": event == dynamics.EVENT_ARRIVE,
-            "collision": event == dynamics.EVENT_COLLISION,
-            "exceed": event == dynamics.EVENT_EXCEED,
-            "timeout": truncated,
-            "diverged": event == dynamics.EVENT_DIVERGED,
-        }
+    def _episode_log(self, code: torch.Tensor, ids: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Per-episode outcome indicators and speeds of the finished episodes ``ids`` (outcome codes ``code``)."""
+        outcome = {name: code == i for i, name in enumerate(rollout.OUTCOMES)}
         for k, v in outcome.items():
             self.outcome_counts[k] += int(v.sum())
         duration_s = self.episode_length_buf[ids].to(torch.float32) * self.sim_cfg.dynamics.dt_s

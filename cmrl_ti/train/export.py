@@ -73,7 +73,7 @@ def record_inputs(cfg: Config, encoder: FrozenEncoder, actor: Actor, steps: int 
     from ..sim.scene import generate_scene
     from ..sim.scene_batch import pack_scenes
     from ..sim.world import World
-    from ..task import navigation
+    from ..task import rollout
 
     preset = cfg.scene.preset
     scene = generate_scene(preset, cfg.scene.resolved_radius_m, seed, arena=cfg.arena,
@@ -85,11 +85,9 @@ def record_inputs(cfg: Config, encoder: FrozenEncoder, actor: Actor, steps: int 
     policy = ActorPolicy(encoder.fresh(), actor)  # CPU modules (export_policy made them so)
     depth, state = [], []
     for _ in range(steps):
-        d = world.render().clone()
-        s = navigation.observation(world, cfg.reward)
-        depth.append(d.numpy().copy())
-        state.append(s.numpy().copy())
-        world.step(policy(d, s))
+        st = rollout.step(world, policy)
+        depth.append(st.depth_m.numpy().copy())
+        state.append(st.state.numpy().copy())
     return np.stack(depth), np.stack(state)
 
 

@@ -294,7 +294,7 @@ class PPOTrainer:
             runner.current_learning_iteration = self.iteration
             ended = {k: env.outcome_counts[k] - before[k] for k in before}
             n_ended = sum(ended.values())
-            train_success = ended["success"] / n_ended if n_ended else None
+            train_success = ended["arrive"] / n_ended if n_ended else None
             last = self.iteration >= total
             if periodic and (self.iteration % stage.eval_every == 0 or last):
                 if evaluating:
