@@ -282,7 +282,7 @@ def test_loopback_hil_flight_reaches_the_goal(tmp_path):
 
 @pytest.mark.slow
 def test_latency_bench_echo_node_answers_every_depth_frame():
-    from cmrl_ti.deploy.bench import bench_loopback
+    from cmrl_ti.bench.deploy import bench_loopback
 
     out = bench_loopback(str(SHIPPED), Config(), frames=12, echo=True)
     assert out["runtime"] == "echo" and out["commands"] >= 12  # 12 + 5 warm-up frames sent

@@ -20,7 +20,7 @@ profile (64 x 64): 64 -> 32 -> 16 -> 8 -> 4 -> 2 -> 2 (five 4 x 4 stride-2 layer
 channels :data:`COMPACT_CHANNELS` = 1-8-16-32-64-64-128, flatten 128 * 2 * 2 = 512; for 32 x 32:
 32 -> 16 -> 8 -> 4 -> 2 -> 2 -> 2. The channel ladder is the release's up to 64 and then narrower, because
 the encoder's mean path must run >= 8,000 images/s on a 2-core CPU (512 images at 64 x 64, see
-``represent/encoder.py:bench_encoder``). The decoder mirrors the encoder layer by layer, output padding chosen
+``bench/encoder.py:bench_encoder``). The decoder mirrors the encoder layer by layer, output padding chosen
 so that every transposed convolution lands exactly on the size its convolution started from; construction
 checks that the decoder's output shape equals the input shape.
 

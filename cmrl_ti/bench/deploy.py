@@ -23,12 +23,7 @@ import numpy as np
 import torch
 
 from ..config import Config
-
-
-def _stats(ms: list[float]) -> dict[str, float]:
-    a = np.asarray(ms)
-    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-            "max_ms": float(a.max()), "mean_ms": float(a.mean()), "samples": int(a.size)}
+from .timing import latency_stats
 
 
 def bench_inference(policy_dir: str, cfg: Config, frames: int = 500, warmup: int = 20,
@@ -53,7 +48,7 @@ def bench_inference(policy_dir: str, cfg: Config, frames: int = 500, warmup: int
                 pol(depth[i], state[i])
                 if i >= warmup:
                     times.append(1e3 * (time.perf_counter() - t0))
-            out[name] = _stats(times)
+            out[name] = latency_stats(times)
         if paced_frames > 0:
             pol = OnnxPolicy.from_folder(policy_dir, threads=1)
             times = []
@@ -62,7 +57,7 @@ def bench_inference(policy_dir: str, cfg: Config, frames: int = 500, warmup: int
                 t0 = time.perf_counter()
                 pol(depth[i % len(depth)], state[i % len(state)])
                 times.append(1e3 * (time.perf_counter() - t0))
-            out["onnx_paced"] = {"rate_hz": 10.0, **_stats(times)}
+            out["onnx_paced"] = {"rate_hz": 10.0, **latency_stats(times)}
         return out
     finally:
         torch.set_num_threads(before)
@@ -120,8 +115,8 @@ class CompetingLoad:
 
 def _echo_node(vehicle: str, listen: str, connect: str) -> None:
     """The transport floor's far end: every depth frame answered at once with a zero command."""
-    from . import messages as m
-    from .transport import Node, run_loop
+    from ..deploy import messages as m
+    from ..deploy.transport import Node, run_loop
 
     node = Node("policy", vehicle, listen=[listen], connect=[connect])
     node.subscribe("depth", lambda f, t: node.publish("cmd", m.Command(node.header("cmd"), 0, (0.0, 0.0, 0.0), 0.0,
@@ -143,9 +138,9 @@ def bench_loopback(policy_dir: str, cfg: Config, frames: int = 200, runtime: str
     """
     import multiprocessing
 
-    from . import messages as m
-    from .launch import free_port, stop_process
-    from .transport import Node, run_loop
+    from ..deploy import messages as m
+    from ..deploy.launch import free_port, stop_process
+    from ..deploy.transport import Node, run_loop
 
     ep = [f"tcp/127.0.0.1:{free_port()}" for _ in range(2)]
     node = Node("bench", "bench0", listen=[ep[0]])
@@ -194,7 +189,7 @@ def bench_loopback(policy_dir: str, cfg: Config, frames: int = 200, runtime: str
     if len(latencies) < frames // 2:
         raise RuntimeError(f"only {len(latencies)} commands came back for {frames} frames")
     return {"runtime": "echo" if echo else runtime, "frames_sent": frames + 5, "commands": len(latencies),
-            **_stats(latencies[5:])}
+            **latency_stats(latencies[5:])}
 
 
 def bench_hil(policy_dir: str, cfg: Config, out_dir, scenes: int = 20, seed: int = 0,
@@ -203,11 +198,11 @@ def bench_hil(policy_dir: str, cfg: Config, out_dir, scenes: int = 20, seed: int
     from pathlib import Path
 
     from ..agent.loading import load_policy
+    from ..deploy.launch import launch
     from ..evaluate.flights import fly
     from ..sim.scene import derive_seed, generate_scene
     from ..sim.scene_batch import pack_scenes
     from ..sim.world import World
-    from .launch import launch
 
     out = Path(out_dir)
     (out / "scenes").mkdir(parents=True, exist_ok=True)
