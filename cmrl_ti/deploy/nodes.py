@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..config import Config
+from ..task import rollout
 from . import messages
 from .transport import Node, run_loop
 
@@ -172,6 +173,170 @@ def run_shaper(cfg: Config, *, vehicle: str = "uav0", stop: threading.Event | No
 # ----------------------------------------------------------------------------------------------------------------------
 
 
+class HilFlight:
+    """One hardware-in-the-loop flight: the 100 Hz vehicle loop, its state as attributes.
+
+    Each :meth:`step` publishes the goal and scene (after 0.3 s of settling, then once a second), takes the
+    newest setpoint of this flight (or the autopilot's offboard setpoint; none fresh: hold), steps the simulated
+    vehicle, publishes odometry (or feeds the autopilot) and depth at the control rate, and ends the flight on an
+    event or at the episode time limit.
+
+    Args:
+        link: The running :class:`HilLink` (node, vehicle, latest setpoint).
+        goal_id: Flight number, carried by the goal and the setpoints that answer it.
+        start, goal: Endpoints (3,) metres.
+        scene_index: Scene of the flight.
+    """
+
+    def __init__(self, link: HilLink, goal_id: int, start, goal, scene_index: int = 0) -> None:
+        self.link, self.goal_id, self.scene_index = link, goal_id, scene_index
+        self.start, self.goal = start, goal
+        hz = link.cfg.deploy.setpoint_hz
+        self.settle_steps = int(0.3 * hz)
+        self.max_steps = int(round(link.cfg.episode.max_episode_s * hz))
+        self.render_every = max(1, int(round(hz / link.cfg.dynamics.control_hz)))
+        self.k = 0
+        self.outcome: str | None = None
+        self.path_m = 0.0
+        self.streamed = False
+        link.sim.reset(start, goal, scene_index)
+        if link.autopilot is not None:
+            link.autopilot.clear()
+        self.positions = [link.sim.pos_m]
+
+    def _setpoint(self):
+        link, flying = self.link, self.k > self.settle_steps
+        if link.autopilot is not None:
+            sp = link.autopilot.setpoint() if flying else None
+            if sp is None and self.streamed:  # offboard lost: the autopilot brakes and holds
+                link.sim.brake_in_place()
+            self.streamed = sp is not None
+            return sp
+        sp = link.latest_setpoint()
+        return sp if (flying and sp is not None and sp.goal_id == self.goal_id and sp.mode != "idle") else None
+
+    def step(self, now: float) -> bool:
+        """One vehicle step; False once the flight has ended (``outcome`` set)."""
+        link, node, sim, k = self.link, self.link.node, self.link.sim, self.k
+        hz = int(link.cfg.deploy.setpoint_hz)
+        if k == self.settle_steps or (k > self.settle_steps and k % hz == 0):
+            node.publish("goal", messages.Goal(node.header("goal"), self.goal_id, tuple(float(g) for g in self.goal)))
+            node.publish_bytes("scene", link.scene_json[self.scene_index])
+        sp = self._setpoint()
+        event = sim.step(sp) if k > self.settle_steps else None
+        p = sim.pos_m
+        self.path_m += float(np.linalg.norm(p - self.positions[-1]))
+        self.positions.append(p)
+        if link.autopilot is not None:
+            link.autopilot.poll(p, sim.vel_mps, sim.euler_rad, sim.omega_radps)
+        else:
+            node.publish("odom", messages.Odometry(node.header("odom"), tuple(p), tuple(sim.vel_mps),
+                                                   tuple(sim.euler_rad), tuple(sim.omega_radps)))
+        if k % self.render_every == 0:
+            node.publish("depth", messages.depth_frame(sim.render(), node.next_seq("depth"), time.time_ns()))
+        node.tick()
+        if k % hz == 0:
+            node.mode = f"flight {self.goal_id}"
+            node.publish_status()
+        self.k = k + 1
+        if event is not None:
+            self.outcome = event
+        elif k - self.settle_steps >= self.max_steps:
+            self.outcome = rollout.OUTCOMES[rollout.TIMEOUT]
+        return self.outcome is None
+
+    @property
+    def time_s(self) -> float:
+        """Flight time after settling."""
+        return max(0, self.k - self.settle_steps) / self.link.cfg.deploy.setpoint_hz
+
+
+class HilLink:
+    """The HIL vehicle's side of the network: its node, the simulated vehicle and what arrives for it.
+
+    ``autopilot`` (a :class:`~cmrl_ti.deploy.mavlink.MavlinkAutopilot`): the vehicle plays a MAVLink
+    autopilot: setpoints come from its offboard stream and the state goes out as ``LOCAL_POSITION_NED`` /
+    ``ATTITUDE`` rather than zenoh odometry; depth, goal and reports stay on zenoh.
+    """
+
+    def __init__(self, cfg: Config, scenes, *, vehicle: str, wait_for: Sequence[str], autopilot=None,
+                 **net: Any) -> None:
+        from .vehicle import SimVehicle
+
+        self.cfg, self.autopilot, self.wait_for = cfg, autopilot, tuple(wait_for)
+        self.sim = SimVehicle(cfg, scenes)
+        self.scene_json = [sc.to_json_text().encode()
+                           for sc in (scenes if isinstance(scenes, (list, tuple)) else [scenes])]
+        self.node = Node("hil", vehicle, **net)
+        self._lock = threading.Lock()
+        self._setpoint: messages.Setpoint | None = None
+        self._seen: set[str] = set()
+        self._latencies: list[float] = []
+        self.node.subscribe("setpoint", self._on_setpoint)
+        self.node.subscribe("cmd", self._on_cmd)
+        for other in self.wait_for:
+            self.node.subscribe(f"status/{other}", self._on_status, kind="status")
+
+    def _on_setpoint(self, sp: messages.Setpoint, t_ns: int) -> None:
+        with self._lock:
+            self._setpoint = sp
+
+    def _on_status(self, st: messages.Status, t_ns: int) -> None:
+        with self._lock:
+            self._seen.add(st.node)
+
+    def _on_cmd(self, cmd: messages.Command, t_ns: int) -> None:
+        with self._lock:
+            self._latencies.append((t_ns - cmd.depth_stamp_ns) * 1e-6)
+
+    def latest_setpoint(self) -> messages.Setpoint | None:
+        """The newest setpoint received (any flight)."""
+        with self._lock:
+            return self._setpoint
+
+    def take_latencies(self) -> list[float]:
+        """Depth-stamp -> command-arrival latencies (ms) since the last call."""
+        with self._lock:
+            out, self._latencies = self._latencies, []
+        return out
+
+    def wait_for_nodes(self, first_flight: tuple | None, timeout_s: float, stop: threading.Event | None) -> None:
+        """Publish status until every ``wait_for`` node has published one (raises ``TimeoutError``)."""
+        t0 = time.monotonic()
+        if self.autopilot is not None and first_flight is not None:  # the bridge starts once the autopilot knows where it is
+            self.sim.reset(first_flight[0], first_flight[1], int(first_flight[2]) if len(first_flight) > 2 else 0)
+        while True:
+            with self._lock:
+                missing = set(self.wait_for) - self._seen
+            if not missing:
+                return
+            if (stop is not None and stop.is_set()) or time.monotonic() - t0 > timeout_s:
+                raise TimeoutError(f"nodes {sorted(missing)} did not come up in {timeout_s:.0f} s")
+            self.node.publish_status()
+            for _ in range(5):
+                if self.autopilot is not None:
+                    self.autopilot.poll(self.sim.pos_m, self.sim.vel_mps, self.sim.euler_rad, self.sim.omega_radps)
+                time.sleep(0.02)
+
+    def report(self, flight: HilFlight) -> dict[str, Any]:
+        """Publish the flight's end and return its report."""
+        node, ap = self.node, self.autopilot
+        outcome = flight.outcome or "aborted"
+        if outcome == rollout.OUTCOMES[rollout.ARRIVE]:  # hold a moment so the other nodes see the end
+            time.sleep(0.2)
+        node.publish("report", messages.FlightReport(node.header("report"), flight.goal_id, outcome, flight.time_s,
+                                                     flight.path_m))
+        lat = self.take_latencies()
+        return {"flight": flight.goal_id, "scene": flight.scene_index, "outcome": outcome, "time_s": flight.time_s,
+                "path_m": flight.path_m, "start_m": list(map(float, flight.start)),
+                "goal_m": list(map(float, flight.goal)), "depth_to_command_ms_p50": _percentile(lat, 50),
+                "depth_to_command_ms_p99": _percentile(lat, 99), "commands": len(lat),
+                "positions_m": np.array(flight.positions).round(3).tolist(),
+                **({} if ap is None else {"mavlink_setpoints": ap.setpoints,
+                                          "mavlink_commands": [c for c, _ in ap.commands],
+                                          "mavlink_mode_requests": len(ap.mode_requests)})}
+
+
 def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
             out_dir: str | Path | None = None, wait_for: Sequence[str] = ("policy", "shaper"),
             wait_timeout_s: float = 60.0, stop: threading.Event | None = None,
@@ -179,132 +344,23 @@ def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
     """Fly ``flights`` with the simulator as the vehicle; returns one report a flight.
 
     ``scenes`` is a scene or a list of them; each flight is ``(start, goal)`` (first scene) or
-    ``(start, goal, scene_index)``.
-
-    Waits until the ``wait_for`` nodes publish a status, then for each flight: reset, publish odometry for
-    0.3 s, publish the goal, then step at 100 Hz on the newest setpoint of this flight (hold without one),
-    render and publish depth at 10 Hz, until an event or the episode time limit.
-
-    ``autopilot`` (a :class:`~cmrl_ti.deploy.mavlink.MavlinkAutopilot`): the vehicle plays a MAVLink
-    autopilot instead: setpoints come from its offboard stream (none fresh: hold) and the state goes out as
-    ``LOCAL_POSITION_NED`` / ``ATTITUDE`` rather than zenoh odometry; depth, goal and reports stay on zenoh.
+    ``(start, goal, scene_index)``. Waits until the ``wait_for`` nodes publish a status, then flies each flight
+    as a :class:`HilFlight` at the setpoint rate. ``autopilot``: see :class:`HilLink`.
     """
-    from .vehicle import SimVehicle
-
-    sim = SimVehicle(cfg, scenes)
-    node = Node("hil", vehicle, **net)
-    lock = threading.Lock()
-    latest: dict[str, Any] = {"setpoint": None}
-    seen: set[str] = set()
-    latencies: list[float] = []
-
-    def on_setpoint(sp: messages.Setpoint, t_ns: int) -> None:
-        with lock:
-            latest["setpoint"] = sp
-
-    def on_status(st: messages.Status, t_ns: int) -> None:
-        with lock:
-            seen.add(st.node)
-
-    def on_cmd(cmd: messages.Command, t_ns: int) -> None:
-        with lock:
-            latencies.append((t_ns - cmd.depth_stamp_ns) * 1e-6)
-
-    node.subscribe("setpoint", on_setpoint)
-    node.subscribe("cmd", on_cmd)
-    for other in wait_for:
-        node.subscribe(f"status/{other}", on_status, kind="status")
-    t0 = time.monotonic()
-    if autopilot is not None and flights:  # the bridge starts only once the autopilot knows where it is
-        sim.reset(flights[0][0], flights[0][1], int(flights[0][2]) if len(flights[0]) > 2 else 0)
-    while not set(wait_for) <= seen:
-        if (stop is not None and stop.is_set()) or time.monotonic() - t0 > wait_timeout_s:
-            node.close()
-            raise TimeoutError(f"nodes {sorted(set(wait_for) - seen)} did not come up in {wait_timeout_s:.0f} s")
-        node.publish_status()
-        for _ in range(5):
-            if autopilot is not None:
-                autopilot.poll(sim.pos_m, sim.vel_mps, sim.euler_rad, sim.omega_radps)
-            time.sleep(0.02)
-    scene_json = [sc.to_json_text().encode() for sc in (scenes if isinstance(scenes, (list, tuple)) else [scenes])]
-    render_every = max(1, int(round(cfg.deploy.setpoint_hz / cfg.dynamics.control_hz)))
-    max_steps = int(round(cfg.episode.max_episode_s * cfg.deploy.setpoint_hz))
+    link = HilLink(cfg, scenes, vehicle=vehicle, wait_for=wait_for, autopilot=autopilot, **net)
     reports: list[dict[str, Any]] = []
     try:
+        link.wait_for_nodes(flights[0] if flights else None, wait_timeout_s, stop)
         for goal_id, flight in enumerate(flights):
             if stop is not None and stop.is_set():
                 break
-            start, goal = flight[0], flight[1]
-            scene_index = int(flight[2]) if len(flight) > 2 else 0
-            sim.reset(start, goal, scene_index)
-            if autopilot is not None:
-                autopilot.clear()
-            with lock:
-                latencies.clear()
-            goal_msg = lambda: messages.Goal(node.header("goal"), goal_id, tuple(float(g) for g in goal))  # noqa: E731
-            positions = [sim.pos_m]
-            state = {"k": 0, "outcome": None, "path": 0.0}
-            settle = int(0.3 * cfg.deploy.setpoint_hz)
-
-            def body(now: float) -> bool:
-                k = state["k"]
-                if k == settle or (k > settle and k % int(cfg.deploy.setpoint_hz) == 0):
-                    node.publish("goal", goal_msg())
-                    node.publish_bytes("scene", scene_json[scene_index])
-                if autopilot is not None:
-                    sp = autopilot.setpoint() if k > settle else None
-                    if sp is None and state.get("streamed"):  # offboard lost: the autopilot brakes and holds
-                        sim.brake_in_place()
-                    state["streamed"] = sp is not None
-                else:
-                    with lock:
-                        sp = latest["setpoint"]
-                    sp = sp if (k > settle and sp is not None and sp.goal_id == goal_id and sp.mode != "idle") else None
-                event = sim.step(sp) if k > settle else None
-                p = sim.pos_m
-                state["path"] += float(np.linalg.norm(p - positions[-1]))
-                positions.append(p)
-                if autopilot is not None:
-                    autopilot.poll(p, sim.vel_mps, sim.euler_rad, sim.omega_radps)
-                else:
-                    node.publish("odom", messages.Odometry(node.header("odom"), tuple(p), tuple(sim.vel_mps),
-                                                           tuple(sim.euler_rad), tuple(sim.omega_radps)))
-                if k % render_every == 0:
-                    node.publish("depth", messages.depth_frame(sim.render(), node._seq["depth"], time.time_ns()))
-                    node._seq["depth"] += 1
-                node.tick()
-                if k % int(cfg.deploy.setpoint_hz) == 0:
-                    node.mode = f"flight {goal_id}"
-                    node.publish_status()
-                state["k"] = k + 1
-                if event is not None:
-                    state["outcome"] = event
-                    return False
-                if k - settle >= max_steps:
-                    state["outcome"] = "timeout"
-                    return False
-                return True
-
-            run_loop(cfg.deploy.setpoint_hz, body, stop)
-            outcome = state["outcome"] or "aborted"
-            if outcome == "arrive":  # hold a moment so the other nodes see the end of the flight
-                time.sleep(0.2)
-            time_s = max(0, state["k"] - settle) / cfg.deploy.setpoint_hz
-            node.publish("report", messages.FlightReport(node.header("report"), goal_id, outcome, time_s,
-                                                         state["path"]))
-            with lock:
-                lat = list(latencies)
-            reports.append({"flight": goal_id, "scene": scene_index, "outcome": outcome, "time_s": time_s, "path_m": state["path"],
-                            "start_m": list(map(float, start)), "goal_m": list(map(float, goal)),
-                            "depth_to_command_ms_p50": _percentile(lat, 50),
-                            "depth_to_command_ms_p99": _percentile(lat, 99), "commands": len(lat),
-                            "positions_m": np.array(positions).round(3).tolist(),
-                            **({} if autopilot is None else {"mavlink_setpoints": autopilot.setpoints,
-                                                             "mavlink_commands": [c for c, _ in autopilot.commands],
-                                                             "mavlink_mode_requests": len(autopilot.mode_requests)})})
-            log(f"hil: flight {goal_id}: {outcome} after {time_s:.1f} s, {state['path']:.1f} m flown")
+            run = HilFlight(link, goal_id, flight[0], flight[1], int(flight[2]) if len(flight) > 2 else 0)
+            link.take_latencies()
+            run_loop(cfg.deploy.setpoint_hz, run.step, stop)
+            reports.append(link.report(run))
+            log(f"hil: flight {goal_id}: {reports[-1]['outcome']} after {run.time_s:.1f} s, {run.path_m:.1f} m flown")
     finally:
-        node.close()
+        link.node.close()
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

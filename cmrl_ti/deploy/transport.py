@@ -157,11 +157,15 @@ class Node:
         self._subs.append(self.session.declare_subscriber(
             key(self.vehicle, topic), lambda sample: handler(sample.payload.to_bytes(), time.time_ns())))
 
-    def header(self, topic: str) -> messages.Header:
-        """The next header of ``topic`` (sequence numbers per topic)."""
+    def next_seq(self, topic: str) -> int:
+        """The next sequence number of ``topic`` (counted per topic)."""
         seq = self._seq[topic]
         self._seq[topic] += 1
-        return messages.header(seq, time.time_ns())
+        return seq
+
+    def header(self, topic: str) -> messages.Header:
+        """The next header of ``topic`` (sequence numbers per topic)."""
+        return messages.header(self.next_seq(topic), time.time_ns())
 
     def tick(self) -> None:
         """Mark one main-loop iteration (for the status rate)."""

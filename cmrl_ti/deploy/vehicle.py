@@ -17,10 +17,10 @@ import numpy as np
 import torch
 
 from ..config import Config
-from ..sim import dynamics
 from ..sim.scene import Scene
 from ..sim.scene_batch import pack_scenes
 from ..sim.world import World
+from ..task import rollout
 
 KP_POS = 2.0
 """Position gain of the tracking controller, 1/s^2."""
@@ -94,8 +94,8 @@ class SimVehicle:
         c, s = math.cos(yaw), math.sin(yaw)
         a_yaw = np.array([c * a_w[0] + s * a_w[1], -s * a_w[0] + c * a_w[1], a_w[2]])
         action = np.concatenate([a_yaw, [yaw_rate]]) / self.scale
-        event = int(self.world.step(torch.tensor(action[None], dtype=torch.float32))[0])
-        return None if event == dynamics.EVENT_NONE else dynamics.EVENT_NAMES[event]
+        code = rollout.classify(self.world.step(torch.tensor(action[None], dtype=torch.float32)))
+        return None if int(code[0]) == rollout.FLYING else rollout.outcome_names(code)[0]
 
     def render(self) -> np.ndarray:
         """The depth image now. Shape: (H, W), metres."""
