@@ -24,13 +24,14 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
+from torch import nn
 from torch.utils.tensorboard import SummaryWriter
 
-from ..config import MemoryConfig, VAEConfig
+from ..config import FitConfig, MemoryConfig, VAEConfig
 from ..config.io import to_dict
 from ..fileio import atomic_save, load_checkpoint, sha256_file
 from ..progress import progress_bar
@@ -296,6 +297,68 @@ def _image_grid(vae: VAE, raw: torch.Tensor, tgt: torch.Tensor, idx: torch.Tenso
     return grid.permute(1, 0, 2, 3).reshape(1, n * h, w3).cpu()
 
 
+@dataclass
+class _FitResult:
+    best: dict[str, Any]
+    epochs: int
+    wall_s: float
+    stopped_by: str
+
+
+def _fit(label: str, prefix: str, build: Callable[[], nn.Module], cfg: FitConfig, out_dir: Path, key: str, *,
+         seed: int, device: torch.device, progress: bool, t0: float, best: dict[str, Any],
+         train_epoch: Callable[[nn.Module, torch.optim.Optimizer, torch.Generator], dict[str, float]],
+         validate: Callable[[nn.Module], dict[str, float]], save_best: Callable[[nn.Module, dict, int], None],
+         log_extra: Callable[[SummaryWriter, nn.Module, int], None] | None = None) -> _FitResult:
+    """The fitting loop the VAE and the LSTM share: Adam with the rate halved on plateau, one held-out pass an
+    epoch, the best checkpoint kept, early stopping on ``patience`` or ``time_budget_s``, and a resume file after
+    every epoch (:class:`_Resume`, keyed by ``key``).
+
+    ``build()`` makes the model inside the seeded RNG; ``train_epoch(model, opt, gen)`` runs one epoch and returns
+    its mean losses (``loss`` and parts); ``validate(model)`` the held-out ones; ``save_best(model, val, epoch)``
+    writes the checkpoint. TensorBoard gets ``{prefix}/train_*``, ``{prefix}/val_*`` and ``{prefix}/lr``.
+    """
+    stopped_by = "max_epochs"
+    with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, progress_bar(progress) as bar:
+        model = build()
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
+        # Halve the rate well before early stopping gives up (release: halve on plateau).
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, cfg.patience // 3))
+        task = bar.add_task(label, total=cfg.max_epochs, info="")
+        resume = _Resume(out_dir, key, device)
+        loop = resume.load(model, opt, sched, gen) or {"epoch": -1, "best": best, "stale": 0, "elapsed_s": 0.0}
+        best, stale, epoch, elapsed0 = loop["best"], loop["stale"], loop["epoch"], loop["elapsed_s"]
+        bar.update(task, completed=epoch + 1)
+        stopped_by = _ended(stale, elapsed0, cfg) or stopped_by  # killed between its last epoch and the end
+        for epoch in range(epoch + 1, cfg.max_epochs if stopped_by == "max_epochs" else 0):
+            model.train()
+            train = train_epoch(model, opt, gen)
+            model.eval()
+            val = validate(model)
+            lr = opt.param_groups[0]["lr"]
+            for k in train:
+                writer.add_scalar(f"{prefix}/train_{k}", train[k], epoch)
+                writer.add_scalar(f"{prefix}/val_{k}", val[k], epoch)
+            writer.add_scalar(f"{prefix}/lr", lr, epoch)
+            if log_extra is not None:
+                log_extra(writer, model, epoch)
+            sched.step(val["loss"])
+            if val["loss"] < best["loss"]:
+                best = {**val, "epoch": epoch}
+                stale = 0
+                save_best(model, val, epoch)
+            else:
+                stale += 1
+            bar.update(task, advance=1, info=f"train {train['loss']:.1f}  val {val['loss']:.1f}  lr {lr:.1e}")
+            elapsed = elapsed0 + time.perf_counter() - t0
+            resume.save(model, opt, sched, gen, {"epoch": epoch, "best": best, "stale": stale, "elapsed_s": elapsed})
+            if (ended := _ended(stale, elapsed, cfg)) is not None:
+                stopped_by = ended
+                break
+        resume.clear()
+    return _FitResult(best=best, epochs=epoch + 1, wall_s=elapsed0 + time.perf_counter() - t0, stopped_by=stopped_by)
+
+
 def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_range_m: float, cfg: VAEConfig,
               out_dir: str | Path, *, device: torch.device | str = "cpu", seed: int = 0, progress: bool = True,
               log_images_every: int = 1, meta_extra: dict[str, Any] | None = None,
@@ -332,65 +395,46 @@ def train_vae(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, max_
     path = out_dir / "vae.pt"
     meta = {"height_px": h, "width_px": w, "latent_dim": cfg.latent_dim, "max_range_m": float(max_range_m),
             **(meta_extra or {})}
-    best: dict[str, Any] = {"loss": float("inf"), "epoch": -1}
-    stopped_by = "max_epochs"
-    with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, progress_bar(progress) as bar:
+    def build() -> VAE:
         vae = VAE(h, w, cfg.latent_dim)
         if init_state_dict is not None:
             vae.load_state_dict(init_state_dict)
-        vae = vae.to(device)
         meta.update(channels=list(vae.channels), layout=vae.layout)
-        opt = torch.optim.Adam(vae.parameters(), lr=cfg.learning_rate)
-        # Halve the rate well before early stopping gives up (release: halve on plateau).
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, cfg.patience // 3))
-        task = bar.add_task("VAE", total=cfg.max_epochs, info="")
-        resume = _Resume(out_dir, _fit_key("vae", cfg, seed, raw_m, target_m, episode), device)
-        loop = resume.load(vae, opt, sched, gen) or {"epoch": -1, "best": best, "stale": 0, "elapsed_s": 0.0}
-        best, stale, epoch, elapsed0 = loop["best"], loop["stale"], loop["epoch"], loop["elapsed_s"]
-        bar.update(task, completed=epoch + 1)
-        stopped_by = _ended(stale, elapsed0, cfg) or stopped_by  # killed between its last epoch and the end
-        for epoch in range(epoch + 1, cfg.max_epochs if stopped_by == "max_epochs" else 0):
-            vae.train()
-            perm = train_idx[torch.randperm(len(train_idx), generator=gen)]
-            sums = np.zeros(3)
-            for i in range(0, len(perm), cfg.batch_size):
-                b = perm[i:i + cfg.batch_size]
-                flip = torch.rand(len(b), generator=gen) < 0.5  # same flip on input and target
-                x, y = (_frames(a, b, max_range_m, flip, device)[:, None] for a in (raw, tgt))
-                x_hat, mu, logvar = vae(x)
-                total, recon, kl = vae_loss(x_hat, y, mu, logvar, cfg.lambda_kl)
-                opt.zero_grad(set_to_none=True)
-                total.backward()
-                opt.step()
-                sums += len(b) * np.array([total.item(), recon.item(), kl.item()])
-            train = dict(zip(("loss", "recon", "kl"), (float(v) for v in sums / len(perm))))
-            val = _vae_eval(vae, raw, tgt, val_idx, max_range_m, cfg.lambda_kl, device)
-            lr = opt.param_groups[0]["lr"]
-            for k in ("loss", "recon", "kl"):
-                writer.add_scalar(f"vae/train_{k}", train[k], epoch)
-                writer.add_scalar(f"vae/val_{k}", val[k], epoch)
-            writer.add_scalar("vae/lr", lr, epoch)
-            if log_images_every > 0 and epoch % log_images_every == 0:
-                writer.add_image("vae/input_target_recon",
-                                 _image_grid(vae, raw, tgt, val_idx[:GRID_IMAGES], max_range_m, device), epoch)
-            sched.step(val["loss"])
-            if val["loss"] < best["loss"]:
-                best = {**val, "epoch": epoch}
-                stale = 0
-                atomic_save(with_hash({"format": VAE_FORMAT, "state_dict": vae.state_dict(), "meta": meta,
-                                        "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, "vae"), path)
-            else:
-                stale += 1
-            bar.update(task, advance=1, info=f"train {train['loss']:.1f}  val {val['loss']:.1f}  lr {lr:.1e}")
-            elapsed = elapsed0 + time.perf_counter() - t0
-            resume.save(vae, opt, sched, gen, {"epoch": epoch, "best": best, "stale": stale, "elapsed_s": elapsed})
-            if (ended := _ended(stale, elapsed, cfg)) is not None:
-                stopped_by = ended
-                break
-        resume.clear()
+        return vae.to(device)
+
+    def train_epoch(vae: VAE, opt: torch.optim.Optimizer, gen: torch.Generator) -> dict[str, float]:
+        perm = train_idx[torch.randperm(len(train_idx), generator=gen)]
+        sums = np.zeros(3)
+        for i in range(0, len(perm), cfg.batch_size):
+            b = perm[i:i + cfg.batch_size]
+            flip = torch.rand(len(b), generator=gen) < 0.5  # same flip on input and target
+            x, y = (_frames(a, b, max_range_m, flip, device)[:, None] for a in (raw, tgt))
+            x_hat, mu, logvar = vae(x)
+            total, recon, kl = vae_loss(x_hat, y, mu, logvar, cfg.lambda_kl)
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            opt.step()
+            sums += len(b) * np.array([total.item(), recon.item(), kl.item()])
+        return dict(zip(("loss", "recon", "kl"), (float(v) for v in sums / len(perm))))
+
+    def save_best(vae: VAE, val: dict, epoch: int) -> None:
+        atomic_save(with_hash({"format": VAE_FORMAT, "state_dict": vae.state_dict(), "meta": meta,
+                               "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, "vae"), path)
+
+    def log_images(writer: SummaryWriter, vae: VAE, epoch: int) -> None:
+        if log_images_every > 0 and epoch % log_images_every == 0:
+            writer.add_image("vae/input_target_recon",
+                             _image_grid(vae, raw, tgt, val_idx[:GRID_IMAGES], max_range_m, device), epoch)
+
+    fit = _fit("VAE", "vae", build, cfg, out_dir, _fit_key("vae", cfg, seed, raw_m, target_m, episode), seed=seed,
+               device=device, progress=progress, t0=t0, best={"loss": float("inf"), "epoch": -1},
+               train_epoch=train_epoch,
+               validate=lambda vae: _vae_eval(vae, raw, tgt, val_idx, max_range_m, cfg.lambda_kl, device),
+               save_best=save_best, log_extra=log_images)
+    best = fit.best
     return {"best_val_loss": best["loss"], "best_epoch": best["epoch"], "val_recon": best["recon"],
             "val_kl": best["kl"], "val_recon_mse_m2": best["recon"] / (h * w) * max_range_m ** 2,
-            "epochs": epoch + 1, "wall_s": elapsed0 + time.perf_counter() - t0, "stopped_by": stopped_by,
+            "epochs": fit.epochs, "wall_s": fit.wall_s, "stopped_by": fit.stopped_by,
             "train_frames": len(train_idx),
             "val_frames": len(val_idx), "train_episodes": len(train_ep), "val_episodes": len(val_ep),
             "path": str(path)}
@@ -499,73 +543,52 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
     meta = {"latent_dim": vae.latent_dim, "hidden_dim": cfg.hidden_dim, "horizon_steps": cfg.horizon_steps,
             "sequence_length": cfg.sequence_length, "carry_state": cfg.carry_state, "height_px": h, "width_px": w,
             "max_range_m": float(max_range_m), "vae_sha256": sha256_file(vae_path), "vae_meta": vmeta}
-    best: dict[str, Any] = {"loss": float("inf"), "epoch": -1, "past": float("nan"), "now": float("nan")}
-    stopped_by = "max_epochs"
-    with _seeded(seed, device) as gen, SummaryWriter(str(out_dir / "tb")) as writer, progress_bar(progress) as bar:
+    def build() -> Memory:
         model = Memory(vae.latent_dim, cfg.hidden_dim)
         if init_state_dict is not None:
             model.load_state_dict(init_state_dict)
-        model = model.to(device)
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, cfg.patience // 3))
-        task = bar.add_task("LSTM", total=cfg.max_epochs, info="")
-        resume = _Resume(out_dir, _fit_key("memory", cfg, seed, raw_m, target_m, episode, step), device)
-        loop = resume.load(model, opt, sched, gen) or {"epoch": -1, "best": best, "stale": 0, "elapsed_s": 0.0}
-        best, stale, epoch, elapsed0 = loop["best"], loop["stale"], loop["epoch"], loop["elapsed_s"]
-        bar.update(task, completed=epoch + 1)
-        stopped_by = _ended(stale, elapsed0, cfg) or stopped_by  # killed between its last epoch and the end
-        for epoch in range(epoch + 1, cfg.max_epochs if stopped_by == "max_epochs" else 0):
-            model.train()
-            if cfg.carry_state:  # truncated BPTT through whole episodes, batch_size episodes at a time
-                perm = train_rows[torch.randperm(len(train_rows), generator=gen)]
-                sums = np.zeros(4)
-                for i in range(0, len(perm), cfg.batch_size):
-                    b = perm[i:i + cfg.batch_size]
-                    flip = torch.rand(len(b), generator=gen) < 0.5  # a whole episode mirrored
-                    sums += _episode_pass(model, vae, mu, mu_flip, tgt, ch, b, flip, max_range_m, device, opt)
-                train = _episode_losses(sums)
-            else:  # independent windows from a zero state (the release's way)
-                perm = train_w[torch.randperm(len(train_w), generator=gen)]
-                wsums = np.zeros(3)
-                for i in range(0, len(perm), cfg.batch_size):
-                    b = perm[i:i + cfg.batch_size]
-                    flip = torch.rand(len(b), generator=gen) < 0.5
-                    total, past, now, _ = _memory_batch(model, vae, mu, mu_flip, tgt, win["now"][b], win["past"][b],
-                                                        win["pv"][b], win["nv"][b], flip, max_range_m, device)
-                    opt.zero_grad(set_to_none=True)
-                    total.backward()
-                    opt.step()
-                    wsums += len(b) * np.array([total.item(), past.item(), now.item()])
-                train = dict(zip(("loss", "past", "now"), (float(v) for v in wsums / len(perm))))
-            model.eval()
-            # Held out as the policy runs it: whole episodes from their first step, the state carried throughout.
-            with torch.inference_mode():
-                vsums = sum((_episode_pass(model, vae, mu, mu_flip, tgt, ch, val_rows[i:i + cfg.batch_size], None,
-                                           max_range_m, device) for i in range(0, len(val_rows), cfg.batch_size)),
-                            np.zeros(4))
-            val = _episode_losses(vsums)
-            for k in ("loss", "past", "now"):
-                writer.add_scalar(f"memory/train_{k}", train[k], epoch)
-                writer.add_scalar(f"memory/val_{k}", val[k], epoch)
-            writer.add_scalar("memory/lr", opt.param_groups[0]["lr"], epoch)
-            sched.step(val["loss"])
-            if val["loss"] < best["loss"]:
-                best = {**val, "epoch": epoch}
-                stale = 0
-                atomic_save(with_hash({"format": MEMORY_FORMAT, "state_dict": model.state_dict(), "meta": meta,
-                                        "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, "memory"),
-                            path)
-            else:
-                stale += 1
-            bar.update(task, advance=1, info=f"train {train['loss']:.1f}  val {val['loss']:.1f}")
-            elapsed = elapsed0 + time.perf_counter() - t0
-            resume.save(model, opt, sched, gen, {"epoch": epoch, "best": best, "stale": stale, "elapsed_s": elapsed})
-            if (ended := _ended(stale, elapsed, cfg)) is not None:
-                stopped_by = ended
-                break
-        resume.clear()
+        return model.to(device)
+
+    def train_epoch(model: Memory, opt: torch.optim.Optimizer, gen: torch.Generator) -> dict[str, float]:
+        if cfg.carry_state:  # truncated BPTT through whole episodes, batch_size episodes at a time
+            perm = train_rows[torch.randperm(len(train_rows), generator=gen)]
+            sums = np.zeros(4)
+            for i in range(0, len(perm), cfg.batch_size):
+                b = perm[i:i + cfg.batch_size]
+                flip = torch.rand(len(b), generator=gen) < 0.5  # a whole episode mirrored
+                sums += _episode_pass(model, vae, mu, mu_flip, tgt, ch, b, flip, max_range_m, device, opt)
+            return _episode_losses(sums)
+        perm = train_w[torch.randperm(len(train_w), generator=gen)]  # independent windows (the release's way)
+        wsums = np.zeros(3)
+        for i in range(0, len(perm), cfg.batch_size):
+            b = perm[i:i + cfg.batch_size]
+            flip = torch.rand(len(b), generator=gen) < 0.5
+            total, past, now, _ = _memory_batch(model, vae, mu, mu_flip, tgt, win["now"][b], win["past"][b],
+                                                win["pv"][b], win["nv"][b], flip, max_range_m, device)
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            opt.step()
+            wsums += len(b) * np.array([total.item(), past.item(), now.item()])
+        return dict(zip(("loss", "past", "now"), (float(v) for v in wsums / len(perm))))
+
+    def validate(model: Memory) -> dict[str, float]:
+        # Held out as the policy runs it: whole episodes from their first step, the state carried throughout.
+        with torch.inference_mode():
+            vsums = sum((_episode_pass(model, vae, mu, mu_flip, tgt, ch, val_rows[i:i + cfg.batch_size], None,
+                                       max_range_m, device) for i in range(0, len(val_rows), cfg.batch_size)),
+                        np.zeros(4))
+        return _episode_losses(vsums)
+
+    def save_best(model: Memory, val: dict, epoch: int) -> None:
+        atomic_save(with_hash({"format": MEMORY_FORMAT, "state_dict": model.state_dict(), "meta": meta,
+                               "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, "memory"), path)
+
+    fit = _fit("LSTM", "memory", build, cfg, out_dir, _fit_key("memory", cfg, seed, raw_m, target_m, episode, step),
+               seed=seed, device=device, progress=progress, t0=t0,
+               best={"loss": float("inf"), "epoch": -1, "past": float("nan"), "now": float("nan")},
+               train_epoch=train_epoch, validate=validate, save_best=save_best)
+    best = fit.best
     return {"best_val_loss": best["loss"], "best_epoch": best["epoch"], "val_past": best["past"],
-            "val_now": best["now"], "epochs": epoch + 1, "wall_s": elapsed0 + time.perf_counter() - t0,
-            "stopped_by": stopped_by,
+            "val_now": best["now"], "epochs": fit.epochs, "wall_s": fit.wall_s, "stopped_by": fit.stopped_by,
             "carry_state": cfg.carry_state, "train_episodes": len(train_rows), "val_episodes": len(val_rows),
             "train_windows": len(train_w), "path": str(path)}
