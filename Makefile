@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test setup bench clean browser
+.PHONY: demo test lint setup bench clean browser
 
 $(STAMP): pyproject.toml
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
@@ -26,7 +26,11 @@ browser:
 	  ( $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq chromium ) >/dev/null 2>&1 \
 	  || echo "chromium could not be installed: the dashboard browser test will be skipped"; }
 
-test: $(STAMP) browser
+# Lint (ruff, the rule set in pyproject.toml) runs first: a lint error fails the test command.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+test: $(STAMP) browser lint
 	$(VENV)/bin/python -m pytest -q
 
 bench: $(STAMP)

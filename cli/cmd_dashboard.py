@@ -49,9 +49,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"dashboard: http://{args.host}:{view.port} (attached to cmrl/{args.attach}/...)", flush=True)
         view.run(args.duration)
         return 0
-    from cmrl_ti.dashboard.app import Dashboard, make_settings, policy_choices
-
     from cmrl_ti.agent.loading import load_policy
+    from cmrl_ti.dashboard.app import Dashboard, make_settings, policy_choices
 
     policies = list(args.policy or [])
     for spec in policies:

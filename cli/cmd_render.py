@@ -14,7 +14,8 @@ def _pose(text: str) -> list[float]:
     try:
         values = [float(v) for v in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"pose must be 6 comma-separated numbers x,y,z,roll,pitch,yaw; got {text!r}")
+        raise argparse.ArgumentTypeError(f"pose must be 6 comma-separated numbers x,y,z,roll,pitch,yaw; got {text!r}") \
+            from None
     if len(values) != 6 or not all(np.isfinite(values)):
         raise argparse.ArgumentTypeError(f"pose must be 6 finite numbers x,y,z,roll,pitch,yaw; got {text!r}")
     return values

@@ -1,5 +1,6 @@
 """``cmrl train --variant V --out runs/NAME``: the five-stage pipeline; ``cmrl train vae|lstm``: one
-representation stage on a recorded dataset."""
+representation stage on a recorded dataset.
+"""
 
 from __future__ import annotations
 
@@ -151,7 +152,8 @@ def run_vae(args: argparse.Namespace) -> int:
 
 def run_lstm(args: argparse.Namespace) -> int:
     from cmrl_ti import runtime
-    from cmrl_ti.represent.training import load_vae, train_memory
+    from cmrl_ti.represent.training import train_memory
+    from cmrl_ti.represent.vae import load_vae
 
     ds, cfg, max_range = _dataset_and_config(args)
     vae_path = Path(args.vae) / "vae.pt"

@@ -22,7 +22,7 @@ _created_dirs: list[Path] = []
 
 
 def point3(text: str) -> tuple[float, float, float]:
-    """argparse type: ``x,y,z`` in metres, finite."""
+    """Argparse type: ``x,y,z`` in metres, finite."""
     import math
 
     try:
@@ -35,7 +35,7 @@ def point3(text: str) -> tuple[float, float, float]:
 
 
 def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
+    """Argparse type: an integer >= 1."""
     try:
         value = int(text)
     except ValueError:
@@ -46,7 +46,7 @@ def positive_int(text: str) -> int:
 
 
 def port_number(text: str) -> int:
-    """argparse type: a TCP port, 1-65535."""
+    """Argparse type: a TCP port, 1-65535."""
     try:
         value = int(text)
     except ValueError:
@@ -59,7 +59,8 @@ def port_number(text: str) -> int:
 def output_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
     """Make sure the output folder ``path`` exists and is writable **before** any work starts (missing parents
     are created). A path that is a file, lies below a file or cannot be created is a :class:`CommandError`
-    naming ``flag``; folders created here are removed again if the command then fails."""
+    naming ``flag``; folders created here are removed again if the command then fails.
+    """
     p = Path(path)
     for q in (p, *p.parents):
         if q.exists() and not q.is_dir():

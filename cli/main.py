@@ -27,13 +27,15 @@ from . import (
 )
 from .common import CommandError, remove_created_dirs
 
-COMMANDS = (cmd_demo, cmd_train, cmd_eval, cmd_deploy, cmd_dashboard, cmd_plot, cmd_scene, cmd_render, cmd_ca, cmd_dataset, cmd_bench)
+COMMANDS = (cmd_demo, cmd_train, cmd_eval, cmd_deploy, cmd_dashboard, cmd_plot, cmd_scene, cmd_render, cmd_ca,
+            cmd_dataset, cmd_bench)
 
 
 class Parser(argparse.ArgumentParser):
     """argparse with usage errors as the same one line as every other user error."""
 
     def error(self, message: str):  # type: ignore[override]
+        """Exit with status 2 and one line naming the problem and the help to read."""
         self.exit(2, f"cmrl: error: {message} (see '{self.prog} --help')\n")
 
 
@@ -48,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def user_error(exc: BaseException) -> str | None:
     """The one-line message for a failure the user caused (bad input, a path that cannot be used), or None for
-    anything else: a real bug keeps its traceback."""
+    anything else: a real bug keeps its traceback.
+    """
     if isinstance(exc, (CommandError, ConfigError, ValueError)):  # ValueError: validation of inputs and files
         return str(exc)
     if isinstance(exc, OSError) and exc.filename is not None:  # a path given by the user: missing, a folder...

@@ -2,20 +2,23 @@
 
 Every artifact (scenes, shards, checkpoints, manifests, results) is written to a
 temporary file beside its target, flushed to disk, then moved into place with ``os.replace``, so a reader or a
-run killed at any moment never sees half a file."""
+run killed at any moment never sees half a file.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, BinaryIO, Callable
+from typing import Any, BinaryIO
 
 
 def read_text(path: str | os.PathLike, what: str = "file") -> str:
     """The UTF-8 text of a user-given file; a folder, a missing file or bytes that are not UTF-8 raise
-    ``ValueError`` / ``FileNotFoundError`` naming the file."""
+    ``ValueError`` / ``FileNotFoundError`` naming the file.
+    """
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{what} {path} is a folder, not a file")
@@ -30,7 +33,8 @@ def read_text(path: str | os.PathLike, what: str = "file") -> str:
 def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> Any:
     """``torch.load`` with ``weights_only=True``: tensors, containers and plain Python values only, plus the
     numpy array reconstructors older checkpoints used for RNG states. Loading someone else's run folder
-    cannot run their code this way."""
+    cannot run their code this way.
+    """
     import numpy as np
     import torch
 

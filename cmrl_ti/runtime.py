@@ -41,7 +41,8 @@ _RUNTIME: Runtime | None = None
 @contextlib.contextmanager
 def stdout_to_stderr() -> Iterator[None]:
     """Send everything written to stdout, by Python or by native code, to stderr inside the block: Taichi prints
-    its banner on stdout, which must hold only a command's output (a benchmark's JSON)."""
+    its banner on stdout, which must hold only a command's output (a benchmark's JSON).
+    """
     sys.stdout.flush()
     try:
         saved = os.dup(1)

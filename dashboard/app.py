@@ -38,7 +38,8 @@ SPEED_MAX_MPS = 4.0
 
 def check_port(host: str, port: int) -> None:
     """Raise ``ValueError`` naming the host or port when the server could not listen there: a host that does
-    not resolve or is not this machine's, or a port that is taken (viser would silently move to the next)."""
+    not resolve or is not this machine's, or a port that is taken (viser would silently move to the next).
+    """
     import errno
 
     try:
@@ -76,7 +77,8 @@ def speed_colors(speed: np.ndarray) -> np.ndarray:
 
 def trail_segments(trails) -> tuple[np.ndarray, np.ndarray] | None:
     """Trails (each a sequence of ``(position (3,), speed)``) -> line segments (S, 2, 3) and their speed colours
-    (S, 2, 3) uint8, or None when no trail has two points."""
+    (S, 2, 3) uint8, or None when no trail has two points.
+    """
     segs, cols = [], []
     for trail in trails:
         if len(trail) >= 2:
@@ -303,7 +305,8 @@ class Dashboard:
 
     def run(self, duration_s: float | None = None, on_frame=None) -> None:
         """Serve until Ctrl-C (or ``duration_s``): ``rate_hz`` display updates, the simulation paced to
-        ``speed`` x real time."""
+        ``speed`` x real time.
+        """
         period = 1.0 / self.rate_hz
         debt = 0.0
         t0 = last = next_t = time.monotonic()
@@ -340,6 +343,7 @@ class Dashboard:
             self.server.stop()
 
     def stop(self) -> None:
+        """Ask the main loop to end."""
         self._stop.set()
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from cmrl_ti.cli.main import main
 
 SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "cmrl"
@@ -42,7 +43,7 @@ def write_bag(path: Path, *, encoding: str = "16UC1", frames: int = 30, odom: bo
     with Writer(path, version=9, storage_plugin=plugin) as w:
         cd = w.add_connection("/camera/depth", Image.__msgtype__, typestore=ts)
         co = w.add_connection("/odom", Odometry.__msgtype__, typestore=ts) if odom else None
-        pause = lambda k, half: int(pause_s * 1e9) if k >= half else 0  # noqa: E731
+        pause = lambda k, half: int(pause_s * 1e9) if k >= half else 0
         stamps = [t0 + k * 100_000_000 + pause(k, frames // 2) for k in range(frames)]
         if duplicate:
             stamps[5] = stamps[4]

@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 import pytest
-from cmrl_ti.cli.main import main
 
+from cmrl_ti.cli.main import main
 from cmrl_ti.sim.scene import Scene, generate_scene
 
 

@@ -11,8 +11,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from cmrl_ti.cli.main import main
 
+from cmrl_ti.cli.main import main
 from cmrl_ti.sim.scene import generate_scene
 
 ROOT = Path(__file__).resolve().parents[1]

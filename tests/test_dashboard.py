@@ -40,7 +40,7 @@ def _run_with_client(dash, client, timeout_s: float = 60.0):
     def target():
         try:
             result["value"] = client(dash)
-        except BaseException as exc:  # noqa: BLE001 - re-raised on the test thread
+        except BaseException as exc:
             result["error"] = exc
         finally:
             dash.stop()
@@ -167,9 +167,9 @@ def test_headless_chromium_screenshot_shows_a_non_blank_3d_canvas(dash, tmp_path
 
 
 def test_attach_mode_shows_a_vehicle_from_zenoh(rt):
-    from cmrl_ti.dashboard.attach import AttachView
     from conftest import make_scene
 
+    from cmrl_ti.dashboard.attach import AttachView
     from cmrl_ti.deploy import messages as m
     from cmrl_ti.deploy.transport import Node
 

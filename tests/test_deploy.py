@@ -117,7 +117,7 @@ def _fly_shaper(commands_until_s: float, total_s: float, acc=(4.0, 0.0, 0.0), ra
     rng = np.random.default_rng(seed) if seed is not None else None
     out = []
     t = 0.0
-    for k in range(int(round(total_s * 100))):
+    for k in range(round(total_s * 100)):
         if k % 10 == 0 and t < commands_until_s:
             a = rng.uniform(-6, 6, 3) if rng is not None else acc
             s.command(a, rng.uniform(-1, 1) if rng is not None else rate, t)
@@ -127,7 +127,7 @@ def _fly_shaper(commands_until_s: float, total_s: float, acc=(4.0, 0.0, 0.0), ra
 
 
 def test_watchdog_engages_within_three_periods_and_brakes_to_a_hold():
-    cfg, _, out = _fly_shaper(commands_until_s=1.0, total_s=4.0)
+    _cfg, _, out = _fly_shaper(commands_until_s=1.0, total_s=4.0)
     last_cmd = 0.9
     modes = [(t, sp.mode) for t, sp in out]
     first_fs = next(t for t, mode in modes if mode == "failsafe")
@@ -416,7 +416,7 @@ def _issue_certificates(folder: Path, names: tuple[str, ...]) -> None:
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     valid = dict(not_valid_before=now - datetime.timedelta(hours=1), not_valid_after=now + datetime.timedelta(days=1))
 
     def build(subject, issuer, public_key, sign_key, ca: bool, extra=()):

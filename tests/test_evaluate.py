@@ -159,13 +159,12 @@ def test_policy_folder_missing_or_for_another_camera_is_refused(rt, tmp_path):
 
 def test_eval_cli_writes_every_output_deterministically(rt, tmp_path, capsys):
     from cmrl_ti.cli.main import main
-
     from cmrl_ti.evaluate.report import validate_results
 
     argv = ["eval", "--policy", "baseline/reactive", "--envs", "ultra-small,extra-large,mixed", "--repetitions", "1",
             "--flights", "2", "--set", "episode.max_episode_s=20"]
-    assert main(argv + ["--out", str(tmp_path / "a")]) == 0
-    assert main(argv + ["--out", str(tmp_path / "b")]) == 0
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 0
+    assert main([*argv, "--out", str(tmp_path / "b")]) == 0
     out = capsys.readouterr().out
     assert "Ultra-small" in out and "Success rate" in out
     a = tmp_path / "a"

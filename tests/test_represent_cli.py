@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 import pytest
-from cmrl_ti.cli.main import main
 
+from cmrl_ti.cli.main import main
 from cmrl_ti.represent.dataset import DatasetWriter
 
 
@@ -32,10 +32,10 @@ FAST = ["--threads", "1", "--set", "represent.vae.max_epochs=2", "--set", "repre
 
 def test_train_vae_lstm_and_eval_repr(rt, tiny_dataset, tmp_path, capsys):
     vae = tmp_path / "runs" / "vae"
-    assert main(["train", "vae", "--data", str(tiny_dataset), "--target", "ca", "--out", str(vae)] + FAST) == 0
+    assert main(["train", "vae", "--data", str(tiny_dataset), "--target", "ca", "--out", str(vae), *FAST]) == 0
     assert (vae / "vae.pt").is_file()
     lstm = tmp_path / "runs" / "lstm"
-    assert main(["train", "lstm", "--data", str(tiny_dataset), "--vae", str(vae), "--out", str(lstm)] + FAST) == 0
+    assert main(["train", "lstm", "--data", str(tiny_dataset), "--vae", str(vae), "--out", str(lstm), *FAST]) == 0
     assert (lstm / "memory.pt").is_file()
     capsys.readouterr()
     report = tmp_path / "repr.json"

@@ -11,18 +11,17 @@ import pytest
 import torch
 
 from cmrl_ti.config import CAMERA_PROFILES, MemoryConfig, VAEConfig
+from cmrl_ti.represent.dataset import split_by_episode
 from cmrl_ti.represent.encoder import FrozenEncoder
 from cmrl_ti.represent.memory import Memory, memory_loss
 from cmrl_ti.represent.training import (
     _episode_pass,
     cut_episode_chunks,
     cut_windows,
-    load_vae,
-    split_by_episode,
     train_memory,
     train_vae,
 )
-from cmrl_ti.represent.vae import VAE, conv_plan, normalize_depth, vae_loss
+from cmrl_ti.represent.vae import VAE, conv_plan, load_vae, normalize_depth, vae_loss
 
 CPU = CAMERA_PROFILES["cpu"]
 PAPER = CAMERA_PROFILES["paper"]
@@ -83,7 +82,7 @@ class TestVAE:
         assert vae.intermediate_sizes() == [(32, 32), (16, 16), (8, 8), (4, 4), (2, 2), (2, 2)]
         assert vae.flat_dim == vae.channels[-1] * 4
         x = torch.rand(3, 1, 64, 64)
-        x_hat, mu, logvar = vae(x)
+        x_hat, mu, _logvar = vae(x)
         assert x_hat.shape == x.shape and mu.shape == (3, 64)
 
     @pytest.mark.parametrize("hw", [(32, 32), (48, 64), (33, 45), (240, 320)])
@@ -398,7 +397,7 @@ def test_train_vae_and_memory_end_to_end(tmp_path):
     assert (tmp_path / "vae" / "vae.pt").is_file() and any((tmp_path / "vae" / "tb").iterdir())
     assert m["val_episodes"] == 1 and m["train_frames"] == 48 and 1 <= m["epochs"] <= 3
     assert np.isfinite(m["best_val_loss"]) and m["val_recon_mse_m2"] > 0
-    vae, meta = load_vae(tmp_path / "vae" / "vae.pt")
+    _vae, meta = load_vae(tmp_path / "vae" / "vae.pt")
     assert (meta["height_px"], meta["width_px"], meta["latent_dim"], meta["target"]) == (32, 32, 8, "ca")
     again = train_vae(raw, ca, episode, 10.0, cfg, tmp_path / "vae2", progress=False, log_images_every=0)
     assert again["best_val_loss"] == m["best_val_loss"]  # seeded CPU runs repeat exactly
@@ -429,7 +428,7 @@ def test_train_vae_and_memory_end_to_end(tmp_path):
 def test_checkpoints_carry_a_content_hash_that_loading_checks(tmp_path):
     import torch as _torch
 
-    raw, ca, episode, step = tiny_dataset()
+    raw, ca, episode, _step = tiny_dataset()
     train_vae(raw, ca, episode, 10.0, VAEConfig(latent_dim=8, batch_size=16, max_epochs=1, val_fraction=0.25),
               tmp_path / "vae", progress=False, log_images_every=0)
     path = tmp_path / "vae" / "vae.pt"
@@ -445,7 +444,7 @@ def test_checkpoints_carry_a_content_hash_that_loading_checks(tmp_path):
 def test_killed_fit_resumes_at_its_next_epoch_and_matches_an_uninterrupted_one(tmp_path, monkeypatch):
     from cmrl_ti.represent import training
 
-    raw, ca, episode, step = tiny_dataset()
+    raw, ca, episode, _step = tiny_dataset()
     cfg = VAEConfig(latent_dim=8, batch_size=16, max_epochs=3, patience=5, val_fraction=0.25)
     whole = train_vae(raw, ca, episode, 10.0, cfg, tmp_path / "whole", progress=False, log_images_every=0)
     real_eval, calls = training._vae_eval, []

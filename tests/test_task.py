@@ -122,8 +122,8 @@ def test_vec_env_resets_inside_step_and_reports_outcomes(rt):
 
 def test_vec_env_truncates_on_time_limit(rt):
     env = make_env(n=2, max_episode_s=0.5)
-    for k in range(5):
-        obs, rew, dones, extras = env.step(torch.zeros(2, 4))
+    for _ in range(5):
+        _, _, dones, extras = env.step(torch.zeros(2, 4))
     assert dones.tolist() == [1, 1]
     assert extras["time_outs"].tolist() == [1.0, 1.0]
     assert extras["log"]["Episode/timeout_rate"].tolist() == [1.0, 1.0]

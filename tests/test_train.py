@@ -58,10 +58,11 @@ def cmrl_run(rt, tmp_path_factory):
 
 def test_every_stage_produces_loadable_artifacts(cmrl_run):
     from cmrl_ti.represent.dataset import load_dataset
-    from cmrl_ti.represent.training import load_memory, load_vae
+    from cmrl_ti.represent.memory import load_memory
+    from cmrl_ti.represent.vae import load_vae
     from cmrl_ti.train.curves import read_curve
 
-    root, cfg, pipe, run = cmrl_run
+    root, _cfg, pipe, run = cmrl_run
     assert list(run["stages"]) == ["initial", "collect", "represent", "final", "export"]
     for name in ("initial", "dataset", "vae-ca", "lstm-ca"):
         assert (pipe.shared(name) / "stage.json").is_file(), name

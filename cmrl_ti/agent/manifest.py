@@ -72,7 +72,8 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
 def check_camera_record(folder: str | Path, manifest: dict[str, Any]) -> None:
     """Refuse a manifest whose camera disagrees with what the folder's hashed files record: the training
     configuration (``config.yaml``: profile, sampling, resolution, FOV, range) and the encoder the weights were
-    saved with (``encoder/encoder.json``: resolution and range). Editing the manifest's label alone fails here."""
+    saved with (``encoder/encoder.json``: resolution and range). Editing the manifest's label alone fails here.
+    """
     import yaml
 
     folder = Path(folder)
@@ -88,7 +89,8 @@ def check_camera_record(folder: str | Path, manifest: dict[str, Any]) -> None:
         bad = [k for k, v in record.items() if v is not None and (claimed.get(k) != v if isinstance(v, str)
                                                                   else float(claimed.get(k, "nan")) != float(v))]
         if bad:
-            raise PolicyError(f"policy {folder}: {MANIFEST} claims camera {', '.join(f'{k}={claimed.get(k)!r}' for k in bad)} "
+            claims = ", ".join(f"{k}={claimed.get(k)!r}" for k in bad)
+            raise PolicyError(f"policy {folder}: {MANIFEST} claims camera {claims} "
                               f"but {name}, which the weights were trained with, says "
                               f"{', '.join(f'{k}={record[k]!r}' for k in bad)}; re-export the policy")
 

@@ -45,7 +45,7 @@ class ReactiveController:
         self.column_az_rad = torch.atan((cam.width_px / 2.0 - j) / cam.focal_px)
         """Azimuth of each column centre in the camera frame (left positive). Shape: (W,)."""
         half_width_m = cfg.airframe.body_radius_m * 2.0
-        self.window_px = max(1, int(math.ceil(2.0 * math.atan(half_width_m / corridor_m) * cam.focal_px)) | 1)
+        self.window_px = max(1, math.ceil(2.0 * math.atan(half_width_m / corridor_m) * cam.focal_px) | 1)
         band = max(1, cam.height_px // 6)
         self.rows = slice(cam.height_px // 2 - band, cam.height_px // 2 + band)
 

@@ -14,7 +14,8 @@ from ..runtime import Runtime
 
 def bench_ca(cfg: Config, rt: Runtime, images: int = 256, scenes: int = 16, repeats: int = 10) -> dict[str, Any]:
     """Images/s of the CA processor on ``images`` depth images from ``scenes`` generated scenes, the time of
-    each stage, and what it did (edge points, inflated and invalid pixel fractions)."""
+    each stage, and what it did (edge points, inflated and invalid pixel fractions).
+    """
     from ..represent.collision_aware import STAGES, CollisionAwareProcessor
     from ..sim.scene import generate_pool
     from ..sim.scene_batch import pack_scenes

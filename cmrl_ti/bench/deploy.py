@@ -40,7 +40,8 @@ def bench_inference(policy_dir: str, cfg: Config, frames: int = 500, warmup: int
         depth = torch.rand(frames + warmup, 1, h, w, generator=gen) * cfg.camera.max_range_m
         state = torch.randn(frames + warmup, 1, 14, generator=gen)
         out: dict[str, Any] = {"threads": 1, "frames": frames}
-        for name, pol in (("torch", load_policy(policy_dir, cfg)), ("onnx", OnnxPolicy.from_folder(policy_dir, threads=1))):
+        engines = (("torch", load_policy(policy_dir, cfg)), ("onnx", OnnxPolicy.from_folder(policy_dir, threads=1)))
+        for name, pol in engines:
             pol.reset(torch.ones(1, dtype=torch.bool))
             times = []
             for i in range(frames + warmup):
@@ -70,7 +71,8 @@ LOADS = ("none", "eval", "busy")
 class CompetingLoad:
     """A stated load running beside a measurement (context manager), as on a companion computer that is never
     idle: ``eval`` keeps a ``cmrl eval`` (quick protocol, every core) running, restarted when it ends; ``busy``
-    runs one busy-loop process per core. ``description`` goes into the benchmark's JSON."""
+    runs one busy-loop process per core. ``description`` goes into the benchmark's JSON.
+    """
 
     def __init__(self, kind: str, policy_dir: str, work_dir) -> None:
         import os

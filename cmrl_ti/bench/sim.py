@@ -15,7 +15,8 @@ from .timing import timed
 
 def bench_sim(cfg: Config, rt: Runtime, steps: int = 60, reference_steps: int = 2) -> dict[str, Any]:
     """Env-steps/s of render + dynamics + collision + reward + observation (with auto-reset), render frames/s,
-    a full reset, and the same step with the brute-force torch reference renderer, in one run."""
+    a full reset, and the same step with the brute-force torch reference renderer, in one run.
+    """
     from ..sim.reference import ReferenceRenderer
     from ..sim.scene import generate_pool
     from ..sim.scene_batch import pack_scenes

@@ -15,7 +15,8 @@ from ..runtime import Runtime
 
 def bench_train(cfg: Config, rt: Runtime, iterations: int = 10, variant: str = "cmrl") -> dict[str, Any]:
     """rsl-rl's own steps/s over ``iterations`` PPO iterations (after 2 warm-up ones) with the ``cmrl`` (VAE
-    mean + LSTM) or ``carl`` (VAE mean) encoder; random frozen weights cost the same as trained ones."""
+    mean + LSTM) or ``carl`` (VAE mean) encoder; random frozen weights cost the same as trained ones.
+    """
     from ..represent.encoder import FrozenEncoder
     from ..sim.scene import generate_pool
     from ..sim.scene_batch import pack_scenes

@@ -36,7 +36,8 @@ from .sim import (
 )
 from .train import CoverageConfig, PolicyStageConfig, PPOConfig, TrainConfig
 
-__all__ = ["CAMERA_PROFILES", "MAX_BATCH_PIXELS", "MAX_ENVS", "MAX_IMAGE_SIDE_PX", "SAMPLING_MODES", "SCENE_PRESETS", "TEST_PRESETS",
+__all__ = ["CAMERA_PROFILES", "MAX_BATCH_PIXELS", "MAX_ENVS", "MAX_IMAGE_SIDE_PX", "SAMPLING_MODES", "SCENE_PRESETS",
+           "TEST_PRESETS",
            "AirframeConfig", "ArenaConfig", "CameraConfig", "CollisionAwareConfig", "Config", "ConfigError",
            "CoverageConfig", "DeployConfig", "DepthNoiseConfig", "DynamicsConfig", "EpisodeConfig", "FitConfig",
            "MemoryConfig", "PPOConfig", "PolicyStageConfig", "RepresentConfig", "RewardConfig", "SceneConfig",
@@ -77,14 +78,14 @@ class Config:
         pixels = self.num_envs * self.camera.width_px * self.camera.height_px
         check(pixels <= MAX_BATCH_PIXELS, "num_envs",
                f"{self.num_envs} environments x {self.camera.width_px} x {self.camera.height_px} px is "
-               f"{pixels:,} depth pixels a step, above the {MAX_BATCH_PIXELS:,} limit ({MAX_BATCH_PIXELS * 4 >> 30} GiB "
-               "of float32); use fewer environments or a smaller image")
+              f"{pixels:,} depth pixels a step, above the {MAX_BATCH_PIXELS:,} limit "
+              f"({MAX_BATCH_PIXELS * 4 >> 30} GiB of float32); use fewer environments or a smaller image")
         check(self.seed >= 0, "seed", "must be >= 0")
 
     @property
     def max_episode_steps(self) -> int:
         """Time limit in control steps."""
-        return int(round(self.episode.max_episode_s * self.dynamics.control_hz))
+        return round(self.episode.max_episode_s * self.dynamics.control_hz)
 
     def with_profile(self, name: str) -> Config:
         """This configuration with the camera replaced by the named profile."""

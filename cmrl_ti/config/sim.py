@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import math
 import types
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Mapping
 
 from .base import MAX_IMAGE_SIDE_PX, ConfigError, check
 
@@ -212,7 +212,7 @@ class CameraConfig:
 
     @property
     def focal_px(self) -> float:
-        """fx = fy in pixels."""
+        """Fx = fy in pixels."""
         return (self.width_px / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
 
     @property

@@ -117,7 +117,8 @@ class CoverageConfig:
     the initial policy's own flights, some with action noise (attitude variety), some with a random initial
     yaw offset (obstacles entering from the side) and some along a side wall (the garage walls are its large
     surfaces). Episode ``k``'s kind is fixed by :func:`cmrl_ti.represent.dataset.episode_kinds`. All
-    fractions 0: the paper's stage 2 (the initial policy alone)."""
+    fractions 0: the paper's stage 2 (the initial policy alone).
+    """
 
     noisy_fraction: float = 0.3
     """Episodes flown with Gaussian action noise."""

@@ -51,7 +51,8 @@ def _stamp_ns(header: Any, fallback_ns: int) -> int:
 
 def image_to_mm(msg: Any) -> np.ndarray:
     """A ``sensor_msgs/Image`` depth message as uint16 millimetres (H, W); ``ValueError`` for another encoding
-    or data that does not fit its size."""
+    or data that does not fit its size.
+    """
     enc = msg.encoding
     if enc not in ENCODINGS:
         raise ValueError(f"encoding {enc!r}")
@@ -191,7 +192,7 @@ def import_bag(path: str | Path, out_dir: str | Path, cfg, *, depth_topic: str, 
     writer = DatasetWriter(out_dir, manifest_extra={
         "camera": camera_signature(cfg.camera), "policy": "recorded",
         "collect": {"source": f"ros2 bag {Path(path).name}", "depth_topic": depth_topic, "odom_topic": odom_topic},
-        "bag": {"frames": int(len(bag.stamps_ns)), "skipped": dict(bag.skipped)}})
+        "bag": {"frames": len(bag.stamps_ns), "skipped": dict(bag.skipped)}})
     for k, idx in enumerate(eps):
         end = bag.odometry[idx[-1]].pos_m
         goal = messages.Goal(messages.header(0, 0), k, tuple(goal_m) if goal_m is not None else end)
@@ -237,7 +238,7 @@ def replay_bag(path: str | Path, policy_spec: str, cfg, *, depth_topic: str, odo
                 row.update(acc_x=out[0], acc_y=out[1], acc_z=out[2], yaw_rate=out[3])
             rows.append(row)
     inf = np.asarray(core.inference_ms) if core.inference_ms else np.zeros(1)
-    summary = {"bag": str(path), "policy": policy_spec, "runtime": runtime, "frames_matched": int(len(bag.stamps_ns)),
+    summary = {"bag": str(path), "policy": policy_spec, "runtime": runtime, "frames_matched": len(bag.stamps_ns),
                "commands": int(reasons.get("commanding", 0)), "outcomes": dict(reasons),
                "skipped": dict(bag.skipped), "inference_ms_p50": float(np.percentile(inf, 50)),
                "inference_ms_p99": float(np.percentile(inf, 99))}

@@ -64,12 +64,14 @@ class PolicyCore:
         self.inference_ms: list[float] = []
 
     def on_goal(self, goal: messages.Goal) -> None:
+        """A goal arrived; a new ``goal_id`` resets the memory and starts a flight."""
         if self.goal is None or goal.goal_id != self.goal.goal_id:
             self.policy.reset(torch.ones(1, dtype=torch.bool))
             self.arrived, self.steps = False, 0
         self.goal = goal
 
     def on_odom(self, odom: messages.Odometry, t_ns: int) -> None:
+        """Keep the newest odometry and when it arrived (ns)."""
         self.odom, self.odom_ns = odom, t_ns
 
     def stale(self, now_ns: int) -> str | None:

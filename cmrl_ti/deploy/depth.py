@@ -33,11 +33,11 @@ def adapt_depth_mm(depth_mm: np.ndarray, camera: CameraConfig) -> np.ndarray:
     h, w = depth.shape
     want = camera.width_px / camera.height_px
     if w / h > want:  # too wide: crop the sides
-        cw = max(1, int(round(h * want)))
+        cw = max(1, round(h * want))
         x0 = (w - cw) // 2
         depth, valid = depth[:, x0:x0 + cw], valid[:, x0:x0 + cw]
     elif w / h < want:
-        ch = max(1, int(round(w / want)))
+        ch = max(1, round(w / want))
         y0 = (h - ch) // 2
         depth, valid = depth[y0:y0 + ch], valid[y0:y0 + ch]
     size = (camera.width_px, camera.height_px)

@@ -51,7 +51,8 @@ def launch(policy: str, scene: str | Sequence[str], out_dir: str | Path, *, flig
            config_args: Sequence[str] = (), runtime: str = "onnx", timeout_s: float = 900.0,
            link: str = "zenoh") -> list[dict[str, Any]]:
     """Run the three nodes (four with ``link="mavlink"``: the vehicle then plays a MAVLink autopilot and a
-    ``deploy mavlink`` node bridges setpoints and odometry); returns the vehicle's flight reports."""
+    ``deploy mavlink`` node bridges setpoints and odometry); returns the vehicle's flight reports.
+    """
     if link not in ("zenoh", "mavlink"):
         raise ValueError(f"--link must be zenoh or mavlink, got {link!r}")
     out = Path(out_dir)
@@ -67,7 +68,7 @@ def launch(policy: str, scene: str | Sequence[str], out_dir: str | Path, *, flig
     base = [sys.executable, "-m", "cmrl_ti.cli.main", "deploy"]
     common = ["--vehicle", vehicle, *config_args]
     mav_port = free_port()
-    connect = lambda name: [a for other in order[:order.index(name)] for a in ("--connect", ep[other])]  # noqa: E731
+    connect = lambda name: [a for other in order[:order.index(name)] for a in ("--connect", ep[other])]
     specs = {
         "hil": [*base, "hil", *scene_args, "--flights", str(flights), "--out", str(out), "--listen", ep["hil"],
                 *(["--mavlink", f"udpin:127.0.0.1:{mav_port}"] if link == "mavlink" else []), *common],

@@ -55,7 +55,8 @@ _ENDPOINT = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):([^:]+):(\d+)$")
 
 def check_endpoint(text: str, flag: str = "--mavlink") -> str:
     """A pymavlink connection string: ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` or a serial
-    device (``/dev/ttyACM0`` or ``/dev/ttyACM0,921600``). Raises ``ValueError`` naming ``flag``."""
+    device (``/dev/ttyACM0`` or ``/dev/ttyACM0,921600``). Raises ``ValueError`` naming ``flag``.
+    """
     if text.startswith("/dev/") or text.upper().startswith("COM"):
         dev, _, baud = text.partition(",")
         if baud and not baud.isdigit():
@@ -95,7 +96,8 @@ def valid(msg: Any) -> bool:
                 and _finite((msg.rollspeed, msg.pitchspeed, msg.yawspeed), MAX_RATE_RADPS))
     if kind == "SET_POSITION_TARGET_LOCAL_NED":
         return (msg.coordinate_frame == FRAME_LOCAL_NED and _finite((msg.x, msg.y, msg.z), MAX_POS_M)
-                and _finite((msg.vx, msg.vy, msg.vz), MAX_VEL_MPS) and _finite((msg.afx, msg.afy, msg.afz), MAX_ACC_MPS2)
+                and _finite((msg.vx, msg.vy, msg.vz), MAX_VEL_MPS)
+                and _finite((msg.afx, msg.afy, msg.afz), MAX_ACC_MPS2)
                 and _finite((msg.yaw,), 4 * math.pi) and _finite((msg.yaw_rate,), MAX_RATE_RADPS))
     return True
 
@@ -144,8 +146,8 @@ def run_mavlink(cfg: Config, endpoint: str, *, vehicle: str = "uav0", arm: bool 
 
     mav = mavutil.mavlink
     t_boot = time.monotonic()
-    boot_ms = lambda: int((time.monotonic() - t_boot) * 1e3) & 0xFFFFFFFF  # noqa: E731
-    heartbeat = lambda: conn.mav.heartbeat_send(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0,  # noqa: E731
+    boot_ms = lambda: int((time.monotonic() - t_boot) * 1e3) & 0xFFFFFFFF
+    heartbeat = lambda: conn.mav.heartbeat_send(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0,
                                                 mav.MAV_STATE_ACTIVE)
     state: dict[str, Any] = {"pos": None, "att": None, "target": None}
     rejected: Counter[str] = Counter()
@@ -250,7 +252,7 @@ class OffboardSetpoint:
 def offboard_setpoint(msg: Any) -> OffboardSetpoint:
     """ENU setpoint from the NED message; fields whose ``*_IGNORE`` bit is set read as 0."""
     mask = int(msg.type_mask)
-    on = lambda bit, v: 0.0 if mask & bit else float(v)  # noqa: E731
+    on = lambda bit, v: 0.0 if mask & bit else float(v)
     pos = ned.ned_to_enu([on(1, msg.x), on(2, msg.y), on(4, msg.z)])
     vel = ned.ned_to_enu([on(8, msg.vx), on(16, msg.vy), on(32, msg.vz)])
     acc = ned.ned_to_enu([on(64, msg.afx), on(128, msg.afy), on(256, msg.afz)])
@@ -262,7 +264,8 @@ def offboard_setpoint(msg: Any) -> OffboardSetpoint:
 class MavlinkAutopilot:
     """The simulated vehicle's autopilot end of a MAVLink link (listening at ``endpoint``, e.g.
     ``udpin:127.0.0.1:14540``). Call :meth:`poll` once a vehicle step: it reads what arrived and reports the
-    vehicle's state; :meth:`setpoint` is the newest offboard setpoint not older than ``max_age_s``."""
+    vehicle's state; :meth:`setpoint` is the newest offboard setpoint not older than ``max_age_s``.
+    """
 
     def __init__(self, endpoint: str, max_age_s: float = 0.3) -> None:
         self.conn = _connect(endpoint, system=1, component=1)
@@ -296,13 +299,15 @@ class MavlinkAutopilot:
         self._sp = None
 
     def setpoint(self) -> OffboardSetpoint | None:
+        """The newest offboard setpoint, or None when none arrived within ``max_age_s``."""
         if self._sp is None or time.monotonic() - self._sp[1] > self.max_age_s:
             return None
         return self._sp[0]
 
     def poll(self, pos_m: np.ndarray, vel_mps: np.ndarray, euler_rad: np.ndarray, omega_radps: np.ndarray) -> None:
         """Read incoming messages, then report the vehicle state (project frames in, NED out) and, each second, a
-        heartbeat."""
+        heartbeat.
+        """
         _drain(self.conn, self._handle, self.rejected)
         ms = int((time.monotonic() - self.t_boot) * 1e3) & 0xFFFFFFFF  # (udpin sends nothing before a peer writes)
         now = time.monotonic()
@@ -317,4 +322,5 @@ class MavlinkAutopilot:
         self.conn.mav.attitude_send(ms, *map(float, att), *map(float, rates))
 
     def close(self) -> None:
+        """Close the MAVLink connection."""
         self.conn.close()

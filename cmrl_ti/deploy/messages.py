@@ -36,6 +36,8 @@ class MessageError(ValueError):
 
 
 class Header(msgspec.Struct, array_like=True, frozen=True):
+    """Every message's first field: protocol version, sequence number and publisher time."""
+
     version: int
     """Protocol version (:data:`PROTOCOL_VERSION`)."""
     seq: int
@@ -45,6 +47,8 @@ class Header(msgspec.Struct, array_like=True, frozen=True):
 
 
 class DepthFrame(msgspec.Struct, frozen=True, tag="depth"):
+    """One depth image (vehicle -> policy node, 10 Hz)."""
+
     header: Header
     width_px: int
     height_px: int
@@ -53,6 +57,8 @@ class DepthFrame(msgspec.Struct, frozen=True, tag="depth"):
 
 
 class Odometry(msgspec.Struct, frozen=True, tag="odom"):
+    """Vehicle state, world frame (vehicle -> policy node and shaper, 100 Hz)."""
+
     header: Header
     pos_m: tuple[float, float, float]
     vel_mps: tuple[float, float, float]
@@ -63,6 +69,8 @@ class Odometry(msgspec.Struct, frozen=True, tag="odom"):
 
 
 class Goal(msgspec.Struct, frozen=True, tag="goal"):
+    """Where to fly (vehicle or operator -> policy node)."""
+
     header: Header
     goal_id: int
     """A new id starts a new flight (the policy node resets its memory)."""
@@ -70,6 +78,8 @@ class Goal(msgspec.Struct, frozen=True, tag="goal"):
 
 
 class Command(msgspec.Struct, frozen=True, tag="cmd"):
+    """The policy's acceleration command (policy node -> shaper, one per depth frame)."""
+
     header: Header
     goal_id: int
     acc_mps2: tuple[float, float, float]
@@ -80,6 +90,8 @@ class Command(msgspec.Struct, frozen=True, tag="cmd"):
 
 
 class Setpoint(msgspec.Struct, frozen=True, tag="setpoint"):
+    """The shaped full-state setpoint (shaper -> vehicle, 100 Hz)."""
+
     header: Header
     goal_id: int
     """The flight the shaper is synchronised to (-1 before the first goal); a vehicle ignores other flights'."""
@@ -98,6 +110,8 @@ class Setpoint(msgspec.Struct, frozen=True, tag="setpoint"):
 
 
 class Status(msgspec.Struct, frozen=True, tag="status"):
+    """A node's heartbeat (every node, 1 Hz)."""
+
     header: Header
     node: str
     mode: str
@@ -111,6 +125,8 @@ class Status(msgspec.Struct, frozen=True, tag="status"):
 
 
 class FlightReport(msgspec.Struct, frozen=True, tag="report"):
+    """How a flight ended (vehicle, once per flight)."""
+
     header: Header
     goal_id: int
     outcome: str

@@ -5,12 +5,14 @@ its core (``controller.PolicyCore``, ``shaping.Shaper``, ``vehicle.SimVehicle``)
 publishes a status heartbeat once a second, and returns on ``stop`` (Ctrl-C in the CLI).
 
 Topics (under ``cmrl/<vehicle>/``): the vehicle publishes ``depth`` (10 Hz), ``odom`` (100 Hz), ``goal`` (1 Hz
-and on every new flight) ``report`` (end of each flight) and ``scene`` (the scene file's JSON, with the goal); the policy node publishes ``cmd`` (one per depth
-frame); the shaper publishes ``setpoint`` (100 Hz). Every node publishes ``status/<node>``.
+and on every new flight) ``report`` (end of each flight) and ``scene`` (the scene file's JSON, with the goal);
+the policy node publishes ``cmd`` (one per depth frame); the shaper publishes ``setpoint`` (100 Hz). Every node
+publishes ``status/<node>``.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import threading
 import time
@@ -193,8 +195,8 @@ class HilFlight:
         self.start, self.goal = start, goal
         hz = link.cfg.deploy.setpoint_hz
         self.settle_steps = int(0.3 * hz)
-        self.max_steps = int(round(link.cfg.episode.max_episode_s * hz))
-        self.render_every = max(1, int(round(hz / link.cfg.dynamics.control_hz)))
+        self.max_steps = round(link.cfg.episode.max_episode_s * hz)
+        self.render_every = max(1, round(hz / link.cfg.dynamics.control_hz))
         self.k = 0
         self.outcome: str | None = None
         self.path_m = 0.0
@@ -303,7 +305,7 @@ class HilLink:
     def wait_for_nodes(self, first_flight: tuple | None, timeout_s: float, stop: threading.Event | None) -> None:
         """Publish status until every ``wait_for`` node has published one (raises ``TimeoutError``)."""
         t0 = time.monotonic()
-        if self.autopilot is not None and first_flight is not None:  # the bridge starts once the autopilot knows where it is
+        if self.autopilot is not None and first_flight is not None:  # the bridge starts once the autopilot has a pose
             self.sim.reset(first_flight[0], first_flight[1], int(first_flight[2]) if len(first_flight) > 2 else 0)
         while True:
             with self._lock:
@@ -420,7 +422,7 @@ def run_record(cfg: Config, out_dir: str | Path, *, vehicle: str = "uav0", durat
             cut = [i for i in range(1, len(frames)) if frames[i][0] != frames[i - 1][0]
                    or (frames[i][1] - frames[i - 1][1]) * 1e-9 > max_gap_s]
             bounds = [0, *cut] + ([len(frames)] if final else [])
-            episodes = [frames[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+            episodes = [frames[a:b] for a, b in itertools.pairwise(bounds)]
             del frames[:bounds[-1]]
         for ep in episodes:
             raw = np.stack([adapt_depth_mm(messages.depth_mm_array(f[2]), cfg.camera) for f in ep])

@@ -80,7 +80,7 @@ class Shaper:
         self._out = OutputParameter(4)
         self._inp.control_interface = ControlInterface.Velocity
         self._inp.max_velocity = [dep.max_speed_mps] * 3 + [self.yaw_rate_limit]
-        self._inp.max_acceleration = list(self.acc_limit) + [dep.max_yaw_accel_radps2]
+        self._inp.max_acceleration = [*list(self.acc_limit), dep.max_yaw_accel_radps2]
         self._inp.max_jerk = [dep.max_jerk_mps3] * 3 + [dep.max_yaw_jerk_radps3]
         self.mode = "idle"
         self.last_command_s: float | None = None
@@ -99,6 +99,7 @@ class Shaper:
 
     @property
     def yaw_rad(self) -> float:
+        """Current shaped yaw."""
         return float(self._inp.current_position[3])
 
     def command(self, acc_yaw_frame_mps2, yaw_rate_radps: float, now_s: float) -> None:

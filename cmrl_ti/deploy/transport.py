@@ -37,7 +37,8 @@ _PATH_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
 def check_endpoint(text: str, flag: str = "--connect") -> str:
     """Validate a zenoh endpoint (``tcp/HOST:PORT``, ``udp/...``, ``tls/...``, ``quic/...``, ``ws/...`` or a
     path protocol such as ``unixsock-stream/PATH``) before any session opens: zenoh retries a malformed or
-    unresolvable ``connect`` endpoint forever, silently. Raises ``ValueError`` naming ``flag``."""
+    unresolvable ``connect`` endpoint forever, silently. Raises ``ValueError`` naming ``flag``.
+    """
     import socket
 
     proto, sep, rest = text.partition("/")
@@ -64,7 +65,8 @@ def check_endpoint(text: str, flag: str = "--connect") -> str:
 
 def loopback_config(listen: Sequence[str] = (), connect: Sequence[str] = (), config_file: str | Path | None = None):
     """A zenoh ``Config``: from ``config_file`` if given, else peer mode on the given endpoints, no multicast.
-    Every endpoint is checked first (:func:`check_endpoint`); a missing or broken file raises ``ValueError``."""
+    Every endpoint is checked first (:func:`check_endpoint`); a missing or broken file raises ``ValueError``.
+    """
     import zenoh
 
     if config_file is not None:
@@ -107,7 +109,8 @@ class Node:
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as exc:
-            where = f"--zenoh-config {config_file}" if config_file else f"listen {list(listen)}, connect {list(connect)}"
+            where = (f"--zenoh-config {config_file}" if config_file
+                     else f"listen {list(listen)}, connect {list(connect)}")
             raise ValueError(f"zenoh: cannot open a session with {where} ({' '.join(str(exc).split())})") from None
         self.rejected: Counter[str] = Counter()
         self.lock = threading.Lock()
@@ -133,7 +136,7 @@ class Node:
                 return
             try:
                 handler(msg, t)
-            except Exception as exc:  # noqa: BLE001 - a bad message must never kill the node
+            except Exception as exc:
                 with self.lock:
                     self.rejected["handler"] += 1
                     self.detail = f"handler error: {exc}"[:200]

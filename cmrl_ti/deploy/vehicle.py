@@ -55,25 +55,30 @@ class SimVehicle:
 
     def brake_in_place(self) -> None:
         """Hold where a maximum-deceleration stop from the current velocity ends (what an autopilot's position
-        hold does when the offboard stream is lost), instead of flying back to the last setpoint."""
+        hold does when the offboard stream is lost), instead of flying back to the last setpoint.
+        """
         v = self.vel_mps
         lim = np.asarray(self.cfg.dynamics.accel_limit_mps2, np.float64)
         self.hold = self.pos_m + v * np.abs(v) / (2.0 * lim)  # per axis: v^2 / 2a along the motion
 
     @property
     def pos_m(self) -> np.ndarray:
+        """Position, world frame. Shape: (3,)."""
         return self.world.pos_w[0].cpu().numpy().astype(np.float64)
 
     @property
     def vel_mps(self) -> np.ndarray:
+        """Velocity, world frame. Shape: (3,)."""
         return self.world.vel_w[0].cpu().numpy().astype(np.float64)
 
     @property
     def euler_rad(self) -> np.ndarray:
+        """Roll, pitch, yaw of body-to-world. Shape: (3,)."""
         return self.world.euler_rad[0].cpu().numpy().astype(np.float64)
 
     @property
     def omega_radps(self) -> np.ndarray:
+        """Body angular velocity (body frame). Shape: (3,)."""
         return self.world.omega_b[0].cpu().numpy().astype(np.float64)
 
     def step(self, setpoint=None) -> str | None:

@@ -1,2 +1,3 @@
 """Evaluation: batched flights, metrics, the paper's protocol (and the validation and single-obstacle ones),
-tables and plots."""
+tables and plots.
+"""

@@ -10,8 +10,8 @@ compacted (``World.subset`` and ``Policy.select``) so stragglers do not pay for 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import numpy as np
 import torch

@@ -8,14 +8,16 @@ time, path length, mean speed, jerk energy. Aggregated per (policy, preset):
 - average speed over successful flights (the paper's "average speed");
 - AvoidBench: path excess ``(flown - shortest) / shortest`` and average goal velocity ``shortest / time`` over
   successful flights (a flight ends on entering the arrival sphere, ``arrive_radius_m`` short of the goal the
-  shortest path runs to, so a perfect straight flight scores about -0.4 m / shortest, -1.4 % at 28 m), energy ``jerk_sum / shortest`` over successful flights, relative end distance
+  shortest path runs to, so a perfect straight flight scores about -0.4 m / shortest, -1.4 % at 28 m), energy
+  ``jerk_sum / shortest`` over successful flights, relative end distance
   ``end distance / start-goal distance`` over all flights.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -49,7 +51,8 @@ def _mean(values: Sequence[float]) -> float | None:
 
 
 def _rate_stats(per_rep: list[float]) -> dict[str, Any]:
-    return {"mean": float(np.mean(per_rep)), "std": float(np.std(per_rep)), "per_repetition": [float(v) for v in per_rep]}
+    return {"mean": float(np.mean(per_rep)), "std": float(np.std(per_rep)),
+            "per_repetition": [float(v) for v in per_rep]}
 
 
 def aggregate(rows: list[dict[str, Any]], radii_m: Sequence[float], repetitions: int) -> dict[str, Any]:
@@ -102,7 +105,8 @@ def summarize(plan: FlightPlan, rows: list[dict[str, Any]], policies: Sequence[s
     summary = {
         "format": RESULTS_FORMAT,
         "protocol": {"name": spec.name, "repetitions": spec.repetitions, "flights": spec.flights, "seed": spec.seed,
-                     "presets": list(spec.presets), "radii_m": {p: list(map(float, r)) for p, r in spec.radii_m.items()}},
+                     "presets": list(spec.presets),
+                     "radii_m": {p: list(map(float, r)) for p, r in spec.radii_m.items()}},
         "camera": camera,
         "policies": list(policies),
         "results": results,

@@ -7,15 +7,15 @@ pure function of (protocol, seed, arena, body radius), so every policy flies the
 goals, on any machine.
 
 Plans themselves (:class:`~cmrl_ti.sim.plans.FlightPlan`) and the endpoint draws (:mod:`cmrl_ti.sim.plans`)
-are scene-level code. Named protocols: ``full`` (8 repetitions x 500 flights), ``quick`` (2 x 50), ``training`` (the paper's
-periodic check during training: nominal preset at its training radius, 6 x 20) and ``validation`` (nominal-size
-obstacles at several densities, :data:`VALIDATION_RADII_M`, 2 x 20 each: model selection that never sees a
+are scene-level code. Named protocols: ``full`` (8 repetitions x 500 flights), ``quick`` (2 x 50), ``training``
+(the paper's periodic check during training: nominal preset at its training radius, 6 x 20) and ``validation``
+(nominal-size obstacles at several densities, :data:`VALIDATION_RADII_M`, 2 x 20 each: model selection that never sees a
 test preset).
 """
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 

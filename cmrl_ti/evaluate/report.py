@@ -15,9 +15,10 @@ import io
 import json
 import math
 import re
+from collections.abc import Iterable, Sequence
 from importlib import resources
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -81,9 +82,9 @@ def _to_plain(obj: Any, null_nonfinite: bool, path: tuple = (), bad: list | None
     elif isinstance(obj, np.generic):
         obj = obj.item()
     if isinstance(obj, dict):
-        return {k: _to_plain(v, null_nonfinite, path + (k,), bad)[0] for k, v in obj.items()}, bad
+        return {k: _to_plain(v, null_nonfinite, (*path, k), bad)[0] for k, v in obj.items()}, bad
     if isinstance(obj, (list, tuple)):
-        return [_to_plain(v, null_nonfinite, path + (i,), bad)[0] for i, v in enumerate(obj)], bad
+        return [_to_plain(v, null_nonfinite, (*path, i), bad)[0] for i, v in enumerate(obj)], bad
     if isinstance(obj, float) and not math.isfinite(obj):
         bad.append((path, obj))
         return (None if null_nonfinite else obj), bad
@@ -284,8 +285,8 @@ def format_table(summary: dict) -> str:
         sr_text = [_DASH if s is None else f"{s['mean']:.2f} ± {s['std']:.2f}" for s in sr]
         speed = [None if r is None else r["avg_speed_mps"] for r in res]
         speed_text = [_DASH if v is None else f"{v:.2f}" for v in speed]
-        body.append([preset_display_name(preset)] + _bold_best([None if s is None else s["mean"] for s in sr], sr_text)
-                    + _bold_best(speed, speed_text))
+        means = [None if s is None else s["mean"] for s in sr]
+        body.append([preset_display_name(preset), *_bold_best(means, sr_text), *_bold_best(speed, speed_text)])
     proto = summary["protocol"]
     caption = (f"Protocol `{proto['name']}` (seed {proto['seed']}): {proto['repetitions']} repetitions × "
                f"{proto['flights']} flights per layout and radius. Success rate: mean ± population std over "

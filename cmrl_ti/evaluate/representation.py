@@ -83,7 +83,8 @@ def evaluate_vae(vae_dir: str | Path, cfg: Config, *, data=None, thin: tuple[tor
         thin: Pre-rendered ``(depth, mask)`` from :func:`thin_obstacle_frames` (shared across VAEs).
         ca_target: CA images of ``thin``'s depth (shared across VAEs).
     """
-    from ..represent.training import load_vae, split_by_episode
+    from ..represent.dataset import split_by_episode
+    from ..represent.vae import load_vae
 
     vae, meta = load_vae(Path(vae_dir) / "vae.pt", device)
     max_range = float(meta["max_range_m"])

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -20,7 +21,8 @@ from .metrics import flight_rows
 
 def sample_flights(plan: FlightPlan, per_preset: int = 12) -> np.ndarray:
     """Flights drawn in the trajectory figure: per preset, the first ``per_preset`` flights of repetition 0 at
-    the densest radius."""
+    the densest radius.
+    """
     picks = []
     for preset in plan.spec.presets:
         densest = min(plan.spec.radii_m[preset])
@@ -29,7 +31,8 @@ def sample_flights(plan: FlightPlan, per_preset: int = 12) -> np.ndarray:
     return np.array(sorted(picks), np.int64)
 
 
-def evaluate(policies: Sequence[str | tuple[str, Policy]], plan: FlightPlan, cfg: Config, device: torch.device | str = "cpu", *,
+def evaluate(policies: Sequence[str | tuple[str, Policy]], plan: FlightPlan, cfg: Config,
+             device: torch.device | str = "cpu", *,
              batch_envs: int = 4096, samples_per_preset: int = 12,
              progress: Callable[[str, int], None] | None = None) -> tuple[list[dict], list[dict], dict[str, float]]:
     """Fly every flight of ``plan`` with every policy.

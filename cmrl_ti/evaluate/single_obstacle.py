@@ -16,9 +16,10 @@ diameter, log scale) and ``flights.csv``.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -64,7 +65,8 @@ def _endpoints(rng: np.random.Generator, cfg: Config) -> tuple[np.ndarray, np.nd
 
 def obstacle_on_line(start_m: np.ndarray, goal_m: np.ndarray, distance_m: float, offset_m: float) -> np.ndarray:
     """Horizontal centre of a cylinder ``distance_m`` along the start-goal line, ``offset_m`` to its left.
-    Shape: (2,)."""
+    Shape: (2,).
+    """
     d = (goal_m - start_m)[:2]
     u = d / np.linalg.norm(d)
     left = np.array([-u[1], u[0]])
@@ -152,13 +154,13 @@ def format_single_obstacle(summary: dict[str, Any]) -> str:
     from .report import policy_display_names
 
     policies = list(summary["policies"])
-    header = ["diameter"] + policy_display_names(policies)
+    header = ["diameter", *policy_display_names(policies)]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for d in summary["diameters_m"]:
         key = f"{d:g}"
         label = f"{d * 100:g} cm" if d < 1 else f"{d:g} m"
         cells = [f"{summary['policies'][p]['by_diameter'][key]['success']:.2f}" for p in policies]
-        lines.append("| " + " | ".join([label] + cells) + " |")
+        lines.append("| " + " | ".join([label, *cells]) + " |")
     lines.append("| all | " + " | ".join(f"{summary['policies'][p]['success']:.2f}" for p in policies) + " |")
     return "\n".join(lines)
 

@@ -124,7 +124,7 @@ class CollisionAwareProcessor:
     def _check(self, depth_m: torch.Tensor) -> tuple[torch.Tensor, bool]:
         """The input as a contiguous float32 ``(N, H, W)`` tensor, and whether it was a single ``(H, W)`` image."""
         if not isinstance(depth_m, torch.Tensor):
-            raise ValueError(f"depth_m must be a torch.Tensor, got {type(depth_m).__name__}")  # noqa: TRY004
+            raise ValueError(f"depth_m must be a torch.Tensor, got {type(depth_m).__name__}")
         hw = (self.camera.height_px, self.camera.width_px)
         if depth_m.ndim not in (2, 3) or tuple(depth_m.shape[-2:]) != hw:
             raise ValueError(f"depth_m must have shape (H, W) or (N, H, W) with (H, W) = {hw} of camera profile "

@@ -20,9 +20,10 @@ not match.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -32,6 +33,19 @@ from ..sim.frames import depth_from_mm, depth_to_mm
 
 DATASET_FORMAT = "cmrl-dataset/1"
 MANIFEST = "manifest.json"
+
+
+def split_by_episode(episode: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Held-out split of whole episodes: ``(train_episode_ids, val_episode_ids)``, sorted.
+
+    At least one episode goes to each side; raises ``ValueError`` with fewer than two episodes.
+    """
+    ids = np.unique(episode)
+    if ids.size < 2:
+        raise ValueError(f"need at least 2 episodes to hold one out for validation, got {ids.size}")
+    n_val = min(max(1, round(val_fraction * ids.size)), ids.size - 1)
+    perm = np.random.default_rng(seed).permutation(ids)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
 @dataclass
@@ -89,7 +103,8 @@ class DatasetWriter:
         t = len(raw_m)
         done = np.zeros(t, bool)
         done[-1] = True
-        self._buffer.append({"raw_mm": depth_to_mm(raw_m), "ca_mm": depth_to_mm(ca_m), "state": np.asarray(state, np.float32),
+        self._buffer.append({"raw_mm": depth_to_mm(raw_m), "ca_mm": depth_to_mm(ca_m),
+                             "state": np.asarray(state, np.float32),
                              "action": np.asarray(action, np.float32), "done": done,
                              "episode": np.full(t, self._next_episode, np.int64),
                              "step": np.arange(t, dtype=np.int32), "scene_seed": np.full(t, scene_seed, np.int64)})
@@ -106,9 +121,9 @@ class DatasetWriter:
         name = f"shard-{len(self.manifest['shards']):05d}.npz"
         path = self.out_dir / name
         atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
-        self.manifest["shards"].append({"file": name, "frames": int(len(arrays["step"])),
+        self.manifest["shards"].append({"file": name, "frames": len(arrays["step"]),
                                         "episodes": len(self._buffer), "sha256": sha256_file(path)})
-        self.manifest["frames"] += int(len(arrays["step"]))
+        self.manifest["frames"] += len(arrays["step"])
         self.manifest["episodes"] += len(self._buffer)
         self._buffer, self._buffered = [], 0
         self._write_manifest()
@@ -161,10 +176,11 @@ EPISODE_KINDS = ("plain", "noisy", "yaw", "wall")
 def episode_kinds(episodes: int, coverage, seed: int = 0) -> list[str]:
     """The kind of each of ``episodes`` episodes: ``round(fraction x episodes)`` of each non-plain kind, the rest
     plain, in a seeded random order (so that every kind is spread over the recording). ``coverage`` None:
-    all plain."""
+    all plain.
+    """
     if coverage is None:
         return ["plain"] * episodes
-    counts = {k: int(round(getattr(coverage, f"{k}_fraction") * episodes)) for k in EPISODE_KINDS[1:]}
+    counts = {k: round(getattr(coverage, f"{k}_fraction") * episodes) for k in EPISODE_KINDS[1:]}
     kinds = [k for k, n in counts.items() for _ in range(n)][:episodes]
     kinds += ["plain"] * (episodes - len(kinds))
     return [kinds[i] for i in np.random.default_rng(seed).permutation(episodes)]

@@ -103,7 +103,6 @@ class FrozenEncoder:
     def from_checkpoints(cls, vae_path: str | Path, memory_path: str | Path | None = None, *, variant: str,
                          device: torch.device | str = "cpu") -> FrozenEncoder:
         """Assemble an encoder from ``train_vae`` / ``train_memory`` outputs (``vae.pt``, ``memory.pt``)."""
-
         if variant not in VARIANTS or variant == "random":
             raise ValueError(f"variant must be one of vanilla, carl, merl, cmrl, got {variant!r}")
         target, uses_memory = VARIANTS[variant]

@@ -9,8 +9,9 @@ carried from step to step and zeroed at episode start (:meth:`Memory.step`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from torch import nn

@@ -21,10 +21,11 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 import torch
@@ -36,11 +37,10 @@ from ..config.io import to_dict
 from ..fileio import atomic_save, load_checkpoint, sha256_file
 from ..progress import progress_bar
 from .checkpoint import with_hash
-from .memory import MEMORY_FORMAT, Memory, load_memory, memory_loss
+from .dataset import split_by_episode
+from .memory import MEMORY_FORMAT, Memory, memory_loss
 from .vae import VAE, VAE_FORMAT, load_vae, normalize_depth, vae_loss
 
-__all__ = ["cut_episode_chunks", "cut_windows", "EpisodeChunks", "load_memory", "load_vae", "split_by_episode",
-           "train_memory", "train_vae", "Windows"]
 GRID_IMAGES = 8
 """Validation frames shown in the TensorBoard image grid."""
 EVAL_BATCH = 256
@@ -60,19 +60,6 @@ def _check_frames(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray,
     for name, a in (("episode", episode), ("step", step)):
         if a is not None and a.shape != (raw_m.shape[0],):
             raise ValueError(f"{name} must have shape ({raw_m.shape[0]},), got {a.shape}")
-
-
-def split_by_episode(episode: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Held-out split of whole episodes: ``(train_episode_ids, val_episode_ids)``, sorted.
-
-    At least one episode goes to each side; raises ``ValueError`` with fewer than two episodes.
-    """
-    ids = np.unique(episode)
-    if ids.size < 2:
-        raise ValueError(f"need at least 2 episodes to hold one out for validation, got {ids.size}")
-    n_val = min(max(1, int(round(val_fraction * ids.size))), ids.size - 1)
-    perm = np.random.default_rng(seed).permutation(ids)
-    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
 @dataclass(frozen=True)
@@ -138,7 +125,8 @@ def cut_windows(episode: np.ndarray, step: np.ndarray, sequence_length: int, hor
 @dataclass(frozen=True)
 class EpisodeChunks:
     """Whole episodes cut into consecutive chunks, for truncated BPTT with the LSTM state carried from one
-    chunk to the next. Index arrays have Shape: (E, C, L) (episode, chunk, position) unless noted."""
+    chunk to the next. Index arrays have Shape: (E, C, L) (episode, chunk, position) unless noted.
+    """
 
     now_idx: np.ndarray
     """Frame of each position (padding repeats the episode's last frame)."""
@@ -220,7 +208,8 @@ when the fit ends."""
 class _Resume:
     """``out_dir/resume.pt``: written after every epoch, so a killed fit continues at its next epoch with the
     same random streams (a resumed CPU fit equals an uninterrupted one). ``key`` identifies the fit (settings
-    and data); a file of another fit is ignored."""
+    and data); a file of another fit is ignored.
+    """
 
     def __init__(self, out_dir: Path, key: str, device: torch.device) -> None:
         self.path, self.key, self.device = out_dir / RESUME_FILE, key, device
@@ -327,10 +316,11 @@ def _fit(label: str, prefix: str, build: Callable[[], nn.Module], cfg: FitConfig
         task = bar.add_task(label, total=cfg.max_epochs, info="")
         resume = _Resume(out_dir, key, device)
         loop = resume.load(model, opt, sched, gen) or {"epoch": -1, "best": best, "stale": 0, "elapsed_s": 0.0}
-        best, stale, epoch, elapsed0 = loop["best"], loop["stale"], loop["epoch"], loop["elapsed_s"]
-        bar.update(task, completed=epoch + 1)
+        best, stale, done, elapsed0 = loop["best"], loop["stale"], loop["epoch"], loop["elapsed_s"]
+        bar.update(task, completed=done + 1)
         stopped_by = _ended(stale, elapsed0, cfg) or stopped_by  # killed between its last epoch and the end
-        for epoch in range(epoch + 1, cfg.max_epochs if stopped_by == "max_epochs" else 0):
+        epoch = done
+        for epoch in range(done + 1, cfg.max_epochs if stopped_by == "max_epochs" else 0):
             model.train()
             train = train_epoch(model, opt, gen)
             model.eval()
@@ -473,7 +463,8 @@ def _episode_pass(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tens
                   device: torch.device, opt: torch.optim.Optimizer | None = None) -> np.ndarray:
     """Run episodes ``rows`` of ``ch`` through their chunks in order, the LSTM state carried (detached between
     chunks: truncated BPTT); with ``opt``, one update per chunk. Returns the sums ``[past SSE, past steps,
-    now SSE, now steps]`` (frames summed over pixels, normalised units)."""
+    now SSE, now steps]`` (frames summed over pixels, normalised units).
+    """
     sums, state = np.zeros(4), None
     for c in range(ch["now"].shape[1]):
         nv = ch["nv"][rows, c]

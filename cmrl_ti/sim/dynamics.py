@@ -80,7 +80,8 @@ def step_kernel(
 ):
     """Advance every environment one control step. ``cmd`` is ``[a_x, a_y, a_z, yaw_rate]`` in physical units
     (m/s^2 in the yaw frame, rad/s). ``traj`` is scratch of shape (N, substeps + 1, 10):
-    position, velocity, acceleration, yaw after each substep."""
+    position, velocity, acceleration, yaw after each substep.
+    """
     for e in range(pos_w.shape[0]):
         # --- integrate all substeps, keeping the states ---------------------------------------------------------
         px, py, pz = pos_w[e, 0], pos_w[e, 1], pos_w[e, 2]

@@ -1,6 +1,7 @@
 """Frame and unit conventions: world x across the garage, y along it, z up; body and camera x forward, y left,
 z up; body-to-world rotation ``R = Rz(yaw) Ry(pitch) Rx(roll)``; depth images as uint16 millimetres on the wire
-and on disk, float32 metres everywhere else."""
+and on disk, float32 metres everywhere else.
+"""
 
 from __future__ import annotations
 
@@ -33,7 +34,8 @@ MM_PER_M = 1000.0
 
 def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
     """Metres -> uint16 millimetres, rounded to nearest in float32 (the renderer's precision, so a recorded
-    dataset is reproducible bit for bit); NaN, infinite and non-positive -> 0, clipped at 65535."""
+    dataset is reproducible bit for bit); NaN, infinite and non-positive -> 0, clipped at 65535.
+    """
     d = np.asarray(depth_m, np.float32)
     d = np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0))
     return np.clip(np.rint(d * np.float32(MM_PER_M)), 0, np.iinfo(np.uint16).max).astype(np.uint16)

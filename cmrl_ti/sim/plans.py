@@ -71,7 +71,8 @@ class FlightPlan:
 def draw_endpoints(scene: Scene, count: int, seed: int, arena: ArenaConfig, body_radius_m: float
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``count`` start/goal pairs in ``scene`` (its own pair first), clear of cylinders by the endpoint
-    clearance and connected by a collision-free path. Returns starts (count, 3), goals (count, 3), lengths."""
+    clearance and connected by a collision-free path. Returns starts (count, 3), goals (count, 3), lengths.
+    """
     rng = np.random.default_rng(seed)
     cyl = np.asarray(scene.cylinders_m).reshape(-1, 3)
     starts, goals, lengths = [np.asarray(scene.start_m)], [np.asarray(scene.goal_m)], [scene.shortest_path_m]
@@ -82,7 +83,8 @@ def draw_endpoints(scene: Scene, count: int, seed: int, arena: ArenaConfig, body
         m = 4 * (count - len(starts)) + 8
         s = rng.uniform(arena.start_min_m, arena.start_max_m, size=(m, 3))
         g = rng.uniform(arena.goal_min_m, arena.goal_max_m, size=(m, 3))
-        ok = clear_of_cylinders(s, cyl, arena.endpoint_clearance_m) & clear_of_cylinders(g, cyl, arena.endpoint_clearance_m)
+        clearance = arena.endpoint_clearance_m
+        ok = clear_of_cylinders(s, cyl, clearance) & clear_of_cylinders(g, cyl, clearance)
         for a, b in zip(s[ok], g[ok]):
             if len(starts) == count:
                 break

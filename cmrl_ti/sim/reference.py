@@ -71,7 +71,8 @@ def render_reference(camera: CameraConfig, cam_pos_w: torch.Tensor, cam_euler_ra
 
 class ReferenceRenderer:
     """Drop-in stand-in for :class:`~cmrl_ti.sim.render.DepthRenderer` built on :func:`render_reference`
-    (point sampling, processed in chunks of ``chunk`` cameras to bound memory). Used by benchmarks."""
+    (point sampling, processed in chunks of ``chunk`` cameras to bound memory). Used by benchmarks.
+    """
 
     def __init__(self, camera: CameraConfig, num_envs: int, device: torch.device | str = "cpu",
                  chunk: int = 16) -> None:

@@ -42,6 +42,8 @@ SCENE_FORMAT = "cmrl-scene/1"
 
 _ENDPOINT_TRIES = 100
 """Start/goal samples tried before offending cylinders are removed instead."""
+DEFAULT_ARENA = ArenaConfig()
+"""The garage every scene uses unless told otherwise."""
 _MAX_POISSON_POINTS = 20_000
 """Refuse radii so small that ``fill_space`` would run for minutes."""
 
@@ -451,7 +453,7 @@ def _layout(preset: str, radius_m: float, seed: int, arena: ArenaConfig) -> tupl
     return cyl, start, goal
 
 
-def generate_scene(preset: str, radius_m: float, seed: int, *, arena: ArenaConfig = ArenaConfig(),
+def generate_scene(preset: str, radius_m: float, seed: int, *, arena: ArenaConfig = DEFAULT_ARENA,
                    body_radius_m: float = AirframeConfig.body_radius_m, max_attempts: int = 50) -> Scene:
     """Generate a solvable garage scene, deterministically.
 

@@ -6,8 +6,9 @@ index write, and the renderer and the collision check read the pool in place (no
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -40,7 +41,7 @@ class SceneBatch:
     room_min_m: tuple[float, float, float]
     room_max_m: tuple[float, float, float]
     min_altitude_m: float
-    scenes: "tuple[Scene, ...]"
+    scenes: tuple[Scene, ...]
 
     @property
     def size(self) -> int:

@@ -12,8 +12,8 @@ region), ``timeout`` (the time limit), ``diverged`` (the integrator produced a n
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 
@@ -32,7 +32,8 @@ _EVENT_TO_OUTCOME = {dynamics.EVENT_NONE: FLYING, dynamics.EVENT_COLLISION: COLL
 
 def classify(event: torch.Tensor, timed_out: torch.Tensor | None = None) -> torch.Tensor:
     """Outcome codes of a step: ``event`` (N,) from ``World.step``, ``timed_out`` (N,) bool where the time limit
-    is reached. A terminal event wins over the time limit. Returns (N,) long, :data:`FLYING` where flights go on."""
+    is reached. A terminal event wins over the time limit. Returns (N,) long, :data:`FLYING` where flights go on.
+    """
     lut = torch.full((max(_EVENT_TO_OUTCOME) + 1,), FLYING, dtype=torch.long, device=event.device)
     for ev, code in _EVENT_TO_OUTCOME.items():
         lut[ev] = code

@@ -46,6 +46,7 @@ class NoFeatures:
     feature_dim = 0
 
     def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
+        """(N, 0) features."""
         return depth_m.new_zeros((depth_m.shape[0], 0))
 
 
@@ -57,12 +58,14 @@ class FlatDepthFeatures:
         self.max_range_m = max_range_m
 
     def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
+        """(N, H * W) features in [0, 1] for in-range depth."""
         return depth_m.reshape(depth_m.shape[0], -1) / self.max_range_m
 
 
 def assemble_observation(state: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
     """``[s_t, features]`` with non-finite values zeroed: the policy input everywhere (training, evaluation,
-    deployment). Shapes: (N, 14), (N, F) -> (N, 14 + F)."""
+    deployment). Shapes: (N, 14), (N, F) -> (N, 14 + F).
+    """
     return torch.nan_to_num(torch.cat([state, features], dim=-1), nan=0.0, posinf=0.0, neginf=0.0)
 
 

@@ -36,15 +36,18 @@ class Ranks:
 
     @classmethod
     def from_env(cls) -> Ranks:
+        """From ``WORLD_SIZE``, ``RANK`` and ``LOCAL_RANK`` (torchrun); one process when unset."""
         return cls(int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0")),
                    int(os.environ.get("LOCAL_RANK", "0")))
 
     @property
     def distributed(self) -> bool:
+        """More than one process."""
         return self.world_size > 1
 
     @property
     def main(self) -> bool:
+        """Rank 0, the one that writes files."""
         return self.rank == 0
 
 

@@ -10,8 +10,9 @@ A policy folder (``policies/<variant>/``) holds what evaluation, the dashboard a
   the wall-clock time of every stage, the machine, the final evaluation and the ONNX check
   (``cmrl_ti/agent/manifest.py`` verifies it on load).
 
-The ONNX graph is :class:`cmrl_ti.agent.onnx.ControllerGraph`. The export replays recorded inputs of a real flight through torch and
-onnxruntime, carrying the LSTM state, and refuses to write a folder whose outputs differ by more than 1e-4.
+The ONNX graph is :class:`cmrl_ti.agent.onnx.ControllerGraph`. The export replays recorded inputs of a real flight
+through torch and onnxruntime, carrying the LSTM state, and refuses to write a folder whose outputs differ by
+more than 1e-4.
 """
 
 from __future__ import annotations

@@ -140,6 +140,7 @@ class Pipeline:
 
     @property
     def run_file(self) -> Path:
+        """``run.json``: the stages run so far and their keys."""
         return self.out_dir / "run.json"
 
     def _check_run_folder(self) -> dict[str, Any]:
@@ -182,7 +183,8 @@ class Pipeline:
 
     def final_pool(self):
         """The final stage's pool: ``train.final_radius_range_m`` in place of the scene's radius range (the same
-        pool as stages 1-2 when that is None)."""
+        pool as stages 1-2 when that is None).
+        """
         rng = self.cfg.train.final_radius_range_m
         if rng is None:
             return self.pool()
@@ -416,7 +418,7 @@ def _on_main(fn: Callable[..., Any], *args: Any) -> Any:
     if distributed.current().main:
         try:
             outcome = (True, fn(*args))
-        except Exception as exc:  # noqa: BLE001 - every rank must stop, not only rank 0
+        except Exception as exc:
             error, outcome = exc, (False, f"{type(exc).__name__}: {exc}")  # a string always pickles
     ok, value = distributed.broadcast(outcome)
     if error is not None:

@@ -59,7 +59,8 @@ class IterationInfo:
 
 def select_best(curve: list[dict[str, Any]]) -> int | None:
     """Index of the curve row to export: the highest ``success_mean``, ties to the later row (more training,
-    same validated success). ``None`` for an empty curve."""
+    same validated success). ``None`` for an empty curve.
+    """
     if not curve:
         return None
     return max(range(len(curve)), key=lambda i: (float(curve[i]["success_mean"]), i))
@@ -139,10 +140,12 @@ class PPOTrainer:
     # ------------------------------------------------------------------------------------------------------------------
     @property
     def checkpoint_path(self) -> Path:
+        """The resume checkpoint."""
         return self.out_dir / CHECKPOINT
 
     @property
     def steps_per_iteration(self) -> int:
+        """Environment steps collected per PPO iteration, all ranks together."""
         return self.cfg.train.ppo.num_steps_per_env * self.env.num_envs * self.runner.gpu_world_size
 
     def _load(self) -> None:
@@ -182,7 +185,8 @@ class PPOTrainer:
 
     def best_dir(self, iteration: int) -> Path:
         """Folder of the actor evaluated at ``iteration`` (kept for every row that was the best when recorded,
-        so that whatever row :func:`select_best` picks after a resume has its actor on disk)."""
+        so that whatever row :func:`select_best` picks after a resume has its actor on disk).
+        """
         return self.out_dir / BEST_DIR / f"iteration-{int(iteration):05d}"
 
     def _save_best(self, row: dict[str, Any]) -> None:
