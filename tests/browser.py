@@ -1,26 +1,21 @@
-"""A headless Chromium driven over the DevTools protocol, for the dashboard's browser test.
+"""A headless Chromium driven by Playwright, for the dashboard's browser test.
 
-Real-time polling (not ``--virtual-time-budget``): the page is screenshotted every second until the 3-D
-canvas shows something or the deadline passes, so a slow machine only makes the test slower. What the
-browser reports about WebGL is kept, so a failure says whether the browser could draw at all.
+Playwright drives Debian's own Chromium (``executable_path``), so nothing is downloaded: ``playwright install`` is
+never needed. Real-time polling (no virtual time): the page is screenshotted every second until the 3-D canvas
+shows something or the deadline passes, so a slow machine only makes the test slower. What the browser reports
+about WebGL, and its console, are kept, so a failure says whether the browser could draw at all.
 """
 
 from __future__ import annotations
 
-import base64
 import io
-import itertools
-import json
-import subprocess
-import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
 
-FLAGS = ("--headless=new", "--no-sandbox", "--disable-gpu-sandbox", "--disable-dev-shm-usage",
-         "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist",
-         "--window-size=1280,800", "--hide-scrollbars", "--no-first-run", "--no-default-browser-check")
+FLAGS = ("--no-sandbox", "--disable-gpu-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader",
+         "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", "--hide-scrollbars", "--no-first-run",
+         "--no-default-browser-check")
 
 WEBGL_PROBE = ("(() => { const c = document.createElement('canvas'); const g = c.getContext('webgl2') || "
                "c.getContext('webgl'); if (!g) return 'none'; const d = g.getExtension('WEBGL_debug_renderer_info');"
@@ -28,68 +23,48 @@ WEBGL_PROBE = ("(() => { const c = document.createElement('canvas'); const g = c
 
 
 class Browser:
-    """``with Browser(chromium, profile_dir) as b: b.open(url); b.screenshot()`` (an (H, W, 3) uint8 array)."""
+    """``with Browser(chromium, profile_dir) as b: b.open(url); b.screenshot()`` (an (H, W, 3) uint8 array).
+
+    Every call must come from the thread that entered the context (Playwright's sync API).
+    """
 
     def __init__(self, executable: str, profile_dir: Path) -> None:
-        self.profile = Path(profile_dir)
-        self.log = self.profile.with_suffix(".log")
-        with open(self.log, "wb") as log:  # a file, not a pipe: chromium's chatter must never block it
-            self.proc = subprocess.Popen([executable, *FLAGS, "--remote-debugging-port=0",
-                                          f"--user-data-dir={self.profile}", "about:blank"],
-                                         stdout=subprocess.DEVNULL, stderr=log)
-        self._ids = itertools.count(1)
-        self.ws = None
+        self.executable, self.profile = executable, Path(profile_dir)
+        self.console: list[str] = []
+        self._pw = self._context = self.page = None
 
     def __enter__(self) -> Browser:
-        from websockets.sync.client import connect
+        from playwright.sync_api import sync_playwright
 
-        port_file = self.profile / "DevToolsActivePort"
-        deadline = time.time() + 60
-        while not port_file.exists() or len(port_file.read_text().split()) < 2:
-            if self.proc.poll() is not None or time.time() > deadline:
-                raise RuntimeError(f"chromium did not start: {self.stderr_tail()}")
-            time.sleep(0.1)
-        port = int(port_file.read_text().split()[0])
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
-            page = next(t for t in json.load(r) if t["type"] == "page")
-        self.ws = connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=10)
+        self._pw = sync_playwright().start()
+        self._context = self._pw.chromium.launch_persistent_context(
+            str(self.profile), executable_path=self.executable, headless=True, args=list(FLAGS),
+            viewport={"width": 1280, "height": 800})
+        self.page = self._context.pages[0] if self._context.pages else self._context.new_page()
+        self.page.on("console", lambda msg: self.console.append(f"{msg.type}: {msg.text}"))
         return self
 
     def __exit__(self, *exc) -> None:
-        if self.ws is not None:
-            self.ws.close()
-        self.proc.terminate()
-        try:
-            self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-
-    def call(self, method: str, **params) -> dict:
-        """One DevTools command; events that arrive meanwhile are dropped."""
-        msg_id = next(self._ids)
-        self.ws.send(json.dumps({"id": msg_id, "method": method, "params": params}))
-        while True:
-            reply = json.loads(self.ws.recv(timeout=60))
-            if reply.get("id") == msg_id:
-                if "error" in reply:
-                    raise RuntimeError(f"{method}: {reply['error']}")
-                return reply.get("result", {})
+        if self._context is not None:
+            self._context.close()
+        if self._pw is not None:
+            self._pw.stop()
 
     def open(self, url: str) -> None:
-        self.call("Page.enable")
-        self.call("Page.navigate", url=url)
+        """Navigate to ``url`` (returns once the page has committed; the page keeps loading)."""
+        self.page.goto(url, wait_until="commit", timeout=60_000)
 
     def evaluate(self, expression: str):
-        return self.call("Runtime.evaluate", expression=expression, returnByValue=True)["result"].get("value")
+        """The value of a JavaScript expression in the page."""
+        return self.page.evaluate(expression)
 
     def screenshot(self) -> np.ndarray:
+        """The viewport as an (H, W, 3) uint8 array."""
         from PIL import Image
 
-        data = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
-        return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+        return np.asarray(Image.open(io.BytesIO(self.page.screenshot())).convert("RGB"))
 
     def stderr_tail(self, lines: int = 15) -> str:
-        """The last of chromium's log lines, those about the GPU and WebGL first."""
-        text = self.log.read_text(errors="replace").splitlines() if self.log.exists() else []
-        keep = [ln for ln in text if any(k in ln for k in ("GPU", "gpu", "GL", "WebGL", "angle", "vulkan"))]
-        return "\n".join((keep or text)[-lines:])
+        """The last of the page's console messages, those about the GPU and WebGL first."""
+        keep = [ln for ln in self.console if any(k in ln for k in ("GPU", "gpu", "GL", "WebGL", "angle"))]
+        return "\n".join((keep or self.console)[-lines:])
