@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _plt():
+def pyplot():
+    """Matplotlib's pyplot on the headless Agg backend (figures are written to files, never shown)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -23,7 +24,7 @@ def _plt():
 
 def depth_to_rgb(depth_m: np.ndarray, max_range_m: float) -> np.ndarray:
     """Colour-map a depth image (near = bright). Shape: (H, W) -> (H, W, 3) uint8."""
-    plt = _plt()
+    plt = pyplot()
     norm = np.clip(np.asarray(depth_m, np.float32) / max_range_m, 0.0, 1.0)
     rgb = plt.get_cmap("turbo_r")(norm)[..., :3]
     rgb[np.asarray(depth_m) <= 0.0] = 0.0  # invalid pixels black
@@ -32,7 +33,7 @@ def depth_to_rgb(depth_m: np.ndarray, max_range_m: float) -> np.ndarray:
 
 def save_depth_png(depth_m: np.ndarray, path: str | Path, max_range_m: float, title: str | None = None) -> None:
     """Write a depth image with a colour bar in metres."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(4.2, 3.6), dpi=120)
     im = ax.imshow(depth_m, cmap="turbo_r", vmin=0.0, vmax=max_range_m, interpolation="nearest")
     fig.colorbar(im, ax=ax, label="depth [m]")
@@ -68,7 +69,7 @@ def draw_top_view(ax, scene, *, trajectories: Sequence[np.ndarray] = (), speeds:
     Returns:
         The last trajectory's ``LineCollection`` (a colour-bar mappable), or None when no flight was drawn.
     """
-    plt = _plt()
+    plt = pyplot()
     from matplotlib.collections import LineCollection, PatchCollection
     from matplotlib.patches import Circle, Rectangle
 
@@ -124,7 +125,7 @@ def plot_top_view(scene, path: str | Path, *, trajectories: Sequence[np.ndarray]
 
     A one-panel figure around :func:`draw_top_view`, which documents the arguments; ``path`` is the PNG to write.
     """
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(4.5, 8.0), dpi=110)
     line = draw_top_view(ax, scene, trajectories=trajectories, speeds=speeds, failures=failures, starts=starts,
                          goals=goals, polyline=polyline, path_label=path_label, title=title)
@@ -165,7 +166,7 @@ def save_depth_pairs_png(raw_m: np.ndarray, processed_m: np.ndarray, path: str |
         raise ValueError(f"need one title per pair ({count}), got {len(titles)}")
     per_row = min(count, 4)
     rows = (count + per_row - 1) // per_row
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(rows, 2 * per_row, figsize=(2.0 * 2 * per_row + 1.0, 2.3 * rows), dpi=110,
                              squeeze=False)
     for ax in axes.flat:

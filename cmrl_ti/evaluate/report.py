@@ -320,9 +320,9 @@ def plot_density(summary: dict, path: str | Path,
     One panel per preset of ``presets`` present in the summary (all presets of the summary when none is), x from
     dense (small radius) to sparse.
     """
-    from cmrl_ti.viz import _plt
+    from cmrl_ti.viz import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     summary = _to_plain(summary, null_nonfinite=True)[0]
     policies = list(summary["policies"])
     names = policy_display_names(policies)
@@ -376,9 +376,9 @@ def plot_trajectories(samples: Sequence[dict], path: str | Path,
     with no sample in that layout shows its own first one. Failed flights end in a red circle; one shared colour
     bar (0-4 m/s).
     """
-    from cmrl_ti.viz import _plt, draw_top_view
+    from cmrl_ti.viz import draw_top_view, pyplot
 
-    plt = _plt()
+    plt = pyplot()
     policies = list(dict.fromkeys(s["policy"] for s in samples))
     chosen = _pick(presets, list(dict.fromkeys(s["preset"] for s in samples)))
     names = dict(zip(policies, policy_display_names(policies)))
