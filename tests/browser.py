@@ -9,7 +9,6 @@ about WebGL, and its console, are kept, so a failure says whether the browser co
 from __future__ import annotations
 
 import io
-from pathlib import Path
 
 import numpy as np
 
@@ -23,30 +22,31 @@ WEBGL_PROBE = ("(() => { const c = document.createElement('canvas'); const g = c
 
 
 class Browser:
-    """``with Browser(chromium, profile_dir) as b: b.open(url); b.screenshot()`` (an (H, W, 3) uint8 array).
+    """``with Browser(chromium) as b: b.open(url); b.screenshot()`` (an (H, W, 3) uint8 array).
 
-    Every call must come from the thread that entered the context (Playwright's sync API).
+    Every call must come from the thread that entered the context (Playwright's sync API). Chromium runs in its
+    new headless mode (``--headless=new``, as a desktop browser renders), not Playwright's default.
     """
 
-    def __init__(self, executable: str, profile_dir: Path) -> None:
-        self.executable, self.profile = executable, Path(profile_dir)
+    def __init__(self, executable: str) -> None:
+        self.executable = executable
         self.console: list[str] = []
-        self._pw = self._context = self.page = None
+        self._pw = self._browser = self._context = self.page = None
 
     def __enter__(self) -> Browser:
         from playwright.sync_api import sync_playwright
 
         self._pw = sync_playwright().start()
-        self._context = self._pw.chromium.launch_persistent_context(
-            str(self.profile), executable_path=self.executable, headless=True, args=list(FLAGS),
-            viewport={"width": 1280, "height": 800})
-        self.page = self._context.pages[0] if self._context.pages else self._context.new_page()
+        self._browser = self._pw.chromium.launch(executable_path=self.executable, headless=False,
+                                                args=["--headless=new", *FLAGS])
+        self._context = self._browser.new_context(viewport={"width": 1280, "height": 800})
+        self.page = self._context.new_page()
         self.page.on("console", lambda msg: self.console.append(f"{msg.type}: {msg.text}"))
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._context is not None:
-            self._context.close()
+        if self._browser is not None:
+            self._browser.close()
         if self._pw is not None:
             self._pw.stop()
 

@@ -6,6 +6,7 @@ The layers are those of ``docs/architecture.md``; a package may import only pack
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import networkx as nx
@@ -42,6 +43,7 @@ def modules() -> dict[str, tuple[Path, bool]]:
     return out
 
 
+@functools.cache
 def import_graph() -> nx.DiGraph:
     """Every import anywhere in a module's body (top level, functions, ``TYPE_CHECKING`` blocks) as an edge."""
     mods = modules()

@@ -145,7 +145,7 @@ def test_headless_chromium_screenshot_shows_a_non_blank_3d_canvas(dash, tmp_path
     from PIL import Image
 
     def client(d):
-        with Browser(CHROMIUM, tmp_path / "profile") as b:
+        with Browser(CHROMIUM) as b:
             b.open(f"http://127.0.0.1:{d.port}/")
             deadline, img, renderer = time.time() + 90, None, None
             while time.time() < deadline:  # real time: a slow machine only waits longer
