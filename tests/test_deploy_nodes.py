@@ -125,23 +125,32 @@ def test_record_then_finetune_exports_a_working_policy(tmp_path, rt):
     stop = threading.Event()
 
     def publish() -> None:  # a "real" vehicle: two short flights of noisy 640 x 480 frames
-        time.sleep(1.0)
         pub = Node("cam", "uav0", connect=[ep])
-        time.sleep(0.5)
-        rng = np.random.default_rng(0)
-        for goal_id in (0, 1):
-            pub.publish("goal", m.Goal(pub.header("goal"), goal_id, (0.0, 29.0, 3.0)))
-            for k in range(25):
-                pub.publish("odom", m.Odometry(pub.header("odom"), (0.0, 1.0 + 0.1 * k, 3.0), (0.0, 1.0, 0.0),
-                                               (0.0, 0.0, math.pi / 2), (0.0, 0.0, 0.0)))
-                mm = rng.integers(500, 9000, (480, 640)).astype(np.uint16)
-                mm[rng.random((480, 640)) < 0.05] = 0
-                pub.publish("depth", m.DepthFrame(pub.header("depth"), 640, 480, mm.tobytes()))
-                time.sleep(0.03)
-            time.sleep(1.2)  # a gap between flights
-        time.sleep(1.0)
-        pub.close()
-        stop.set()
+        try:
+            up = threading.Event()
+            pub.subscribe("status/record", lambda st, t: up.set(), kind="status")
+            if not up.wait(60):  # publish only once the recorder is connected (its status reached us)
+                return
+            time.sleep(0.3)
+            rng = np.random.default_rng(0)
+            for goal_id in (0, 1):
+                pub.publish("goal", m.Goal(pub.header("goal"), goal_id, (0.0, 29.0, 3.0)))
+                # Topics arrive on separate subscriber callbacks, unordered between them: a frame sent right
+                # behind the goal can be tagged with the previous goal (a 1-frame extra episode). A vehicle
+                # sends its goal well before the flight's frames; so does this one.
+                time.sleep(0.2)
+                for k in range(25):
+                    pub.publish("odom", m.Odometry(pub.header("odom"), (0.0, 1.0 + 0.1 * k, 3.0), (0.0, 1.0, 0.0),
+                                                   (0.0, 0.0, math.pi / 2), (0.0, 0.0, 0.0)))
+                    mm = rng.integers(500, 9000, (480, 640)).astype(np.uint16)
+                    mm[rng.random((480, 640)) < 0.05] = 0
+                    pub.publish("depth", m.DepthFrame(pub.header("depth"), 640, 480, mm.tobytes()))
+                    time.sleep(0.03)
+                time.sleep(1.2)  # a gap between flights
+            time.sleep(1.0)
+        finally:
+            pub.close()
+            stop.set()
 
     thread = threading.Thread(target=publish)
     thread.start()

@@ -436,6 +436,7 @@ def run_record(cfg: Config, out_dir: str | Path, *, vehicle: str = "uav0", durat
             time.sleep(0.5)
             flush_episodes(final=False)
             node.tick()
+            node.heartbeat(time.monotonic())
     except KeyboardInterrupt:
         pass
     finally:
