@@ -7,6 +7,8 @@ import json
 import time
 from pathlib import Path
 
+from cmrl_ti.progress import progress_bar
+
 from .common import CommandError, build_config, config_options, output_dir, output_file
 
 
@@ -49,14 +51,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
 
     from cmrl_ti import runtime
     from cmrl_ti.agent.manifest import camera_signature, read_manifest
@@ -89,9 +83,7 @@ def run(args: argparse.Namespace) -> int:
     if args.protocol == "single-obstacle" and not args.scene:
         return run_single_obstacle(args, cfg, rt, console)
     t0 = time.perf_counter()
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-               TimeRemainingColumn())
-    with Progress(*columns, console=console) as bar:
+    with progress_bar(console=console, info=False) as bar:
         if scene is not None:
             plan = plan_for_scene(scene, cfg, flights=args.flights or 1, seed=args.seed)
         else:
@@ -118,7 +110,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_single_obstacle(args: argparse.Namespace, cfg, rt, console) -> int:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from cmrl_ti.evaluate.runner import evaluate
     from cmrl_ti.evaluate.single_obstacle import (
@@ -130,8 +121,7 @@ def run_single_obstacle(args: argparse.Namespace, cfg, rt, console) -> int:
 
     t0 = time.perf_counter()
     sop = build_single_obstacle_plan(cfg, flights=args.flights or 2, seed=args.seed)
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console) as bar:
+    with progress_bar(console=console, info=False) as bar:
         tasks = {p: bar.add_task(f"flying {p}", total=sop.plan.size) for p in args.policy}
         rows, _, _ = evaluate(args.policy, sop.plan, cfg, rt.torch_device, batch_envs=args.batch_envs,
                               samples_per_preset=0, progress=lambda p, k: bar.advance(tasks[p], k))

@@ -5,11 +5,14 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from rich.console import Console
     from rich.progress import Progress
 
 
-def progress_bar(enabled: bool = True) -> Progress:
-    """A rich progress bar: description, bar, done/total, elapsed, ETA and a free ``info`` field per task."""
+def progress_bar(enabled: bool = True, *, console: Console | None = None, info: bool = True) -> Progress:
+    """A rich progress bar: description, bar, done/total, elapsed, ETA and (``info``) a free ``info`` field that
+    every task then needs (``add_task(..., info="")``). ``console``: where to draw (default: rich's).
+    """
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -19,5 +22,8 @@ def progress_bar(enabled: bool = True) -> Progress:
         TimeRemainingColumn,
     )
 
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[info]}"), disable=not enabled)
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("eta"), TimeRemainingColumn()]
+    if info:
+        columns.append(TextColumn("{task.fields[info]}"))
+    return Progress(*columns, console=console, disable=not enabled)

@@ -30,14 +30,24 @@ _EVENT_TO_OUTCOME = {dynamics.EVENT_NONE: FLYING, dynamics.EVENT_COLLISION: COLL
                      dynamics.EVENT_EXCEED: EXCEED, dynamics.EVENT_ARRIVE: ARRIVE, dynamics.EVENT_DIVERGED: DIVERGED}
 
 
+_LUTS: dict[torch.device, torch.Tensor] = {}
+
+
+def _lut(device: torch.device) -> torch.Tensor:
+    """Event code -> outcome code, built once per device (``classify`` runs every step)."""
+    if device not in _LUTS:
+        lut = torch.full((max(_EVENT_TO_OUTCOME) + 1,), FLYING, dtype=torch.long)
+        for ev, code in _EVENT_TO_OUTCOME.items():
+            lut[ev] = code
+        _LUTS[device] = lut.to(device)
+    return _LUTS[device]
+
+
 def classify(event: torch.Tensor, timed_out: torch.Tensor | None = None) -> torch.Tensor:
     """Outcome codes of a step: ``event`` (N,) from ``World.step``, ``timed_out`` (N,) bool where the time limit
     is reached. A terminal event wins over the time limit. Returns (N,) long, :data:`FLYING` where flights go on.
     """
-    lut = torch.full((max(_EVENT_TO_OUTCOME) + 1,), FLYING, dtype=torch.long, device=event.device)
-    for ev, code in _EVENT_TO_OUTCOME.items():
-        lut[ev] = code
-    code = lut[event.long()]
+    code = _lut(event.device)[event.long()]
     if timed_out is not None:
         code = torch.where((code == FLYING) & timed_out.to(code.device), TIMEOUT, code)
     return code
