@@ -28,6 +28,7 @@ from .sim import (
     DepthNoiseConfig,
     DynamicsConfig,
     EpisodeConfig,
+    PoleRowConfig,
     RewardConfig,
     SceneConfig,
     ScenePreset,
@@ -40,8 +41,8 @@ __all__ = ["CAMERA_PROFILES", "MAX_BATCH_PIXELS", "MAX_ENVS", "MAX_IMAGE_SIDE_PX
            "TEST_PRESETS",
            "AirframeConfig", "ArenaConfig", "CameraConfig", "CollisionAwareConfig", "Config", "ConfigError",
            "CoverageConfig", "DeployConfig", "DepthNoiseConfig", "DynamicsConfig", "EpisodeConfig", "FitConfig",
-           "MemoryConfig", "PPOConfig", "PolicyStageConfig", "RepresentConfig", "RewardConfig", "SceneConfig",
-           "ScenePreset", "TrainConfig", "VAEConfig", "camera_profile", "check", "scene_preset"]
+           "MemoryConfig", "PPOConfig", "PoleRowConfig", "PolicyStageConfig", "RepresentConfig", "RewardConfig",
+           "SceneConfig", "ScenePreset", "TrainConfig", "VAEConfig", "camera_profile", "check", "scene_preset"]
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -154,6 +154,33 @@ class SceneConfig:
         return self.radius_m if self.radius_m is not None else scene_preset(self.preset).default_radius_m
 
 
+@dataclass(frozen=True, kw_only=True)
+class PoleRowConfig:
+    """Rows of nominal poles in a training pool: each row is one wide obstacle with nominal-size parts.
+
+    A fraction of a layout's cylinders is replaced, each by a straight row of poles centred on it, in a random
+    direction, with one diameter per row from the preset's range and surface gaps narrower than the drone.
+    The row keeps ``arena.min_gap_m`` to every other cylinder (its ends are dropped until it fits; a row of
+    fewer than ``min_poles`` stays the single cylinder). Fraction 0 (the default) changes nothing.
+    """
+
+    fraction: float = 0.0
+    """Share of a layout's cylinders that become rows."""
+    length_range_m: tuple[float, float] = (1.0, 5.0)
+    """Each row's drawn length (end centre to end centre plus one diameter) is uniform in this range."""
+    gap_range_m: tuple[float, float] = (0.05, 0.2)
+    """Free gap between neighbouring poles of a row, uniform per row (below the drone's width)."""
+    min_poles: int = 3
+    """Shortest row kept."""
+
+    def __post_init__(self) -> None:
+        check(0 <= self.fraction <= 1, "fraction", f"must be in [0, 1], got {self.fraction}")
+        for name in ("length_range_m", "gap_range_m"):
+            lo, hi = getattr(self, name)
+            check(0 < lo <= hi, name, f"need 0 < low <= high, got {getattr(self, name)}")
+        check(self.min_poles >= 2, "min_poles", f"must be >= 2, got {self.min_poles}")
+
+
 # ----------------------------------------------------------------------------------------------------------------------
 # Camera
 # ----------------------------------------------------------------------------------------------------------------------

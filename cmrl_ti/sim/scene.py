@@ -28,10 +28,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.stats import qmc
 
-from cmrl_ti.config import AirframeConfig, ArenaConfig, Config, EpisodeConfig, scene_preset
+from cmrl_ti.config import AirframeConfig, ArenaConfig, Config, EpisodeConfig, PoleRowConfig, scene_preset
 
 from ..fileio import atomic_write_text, read_text
-from .endpoints import surface_gap_m
+from .endpoints import clear_of_cylinders, surface_gap_m
 from .paths import shortest_path, shortest_path_length_m
 
 __all__ = ["SCENE_FORMAT", "Scene", "check_geometry", "derive_seed", "generate_pool", "generate_scene", "shortest_path",
@@ -437,10 +437,66 @@ def _place_endpoints(cyl: np.ndarray, arena: ArenaConfig, rng: np.random.Generat
     return starts[k], goals[k], cyl[~bad[k]]
 
 
-def _layout(preset: str, radius_m: float, seed: int, arena: ArenaConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _longest_run(mask: np.ndarray) -> tuple[int, int]:
+    """``(start, stop)`` of the longest run of True in a 1-D bool array (the first one on ties; (0, 0) if none)."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    if edges.size == 0:
+        return 0, 0
+    starts, stops = edges[0::2], edges[1::2]
+    k = int(np.argmax(stops - starts))
+    return int(starts[k]), int(stops[k])
+
+
+def _pole_rows(cyl: np.ndarray, rows: PoleRowConfig, diameter_range_m: tuple[float, float], arena: ArenaConfig,
+               rng: np.random.Generator) -> np.ndarray:
+    """Replace ``rows.fraction`` of the cylinders by rows of poles (see :class:`PoleRowConfig`).
+
+    Rows are settled in a random order. Each is a straight line of poles centred on the cylinder it replaces,
+    one diameter per row, neighbouring surfaces a drawn gap apart. Of its poles, only those with centres in
+    the obstacle area and ``arena.min_gap_m`` from every other cylinder and settled pole count, and the row
+    keeps the longest run of such consecutive poles; a run shorter than ``rows.min_poles`` leaves the
+    original cylinder in place.
+
+    Args:
+        cyl: Shape: (K, 3) rows ``[x_m, y_m, radius_m]``, every pair already ``arena.min_gap_m`` apart.
+
+    Returns:
+        Shape: (K', 3), the cylinders not chosen followed by each row's poles (or its original cylinder).
+    """
+    chosen = np.flatnonzero(rng.random(len(cyl)) < rows.fraction)
+    if chosen.size == 0:
+        return cyl
+    chosen = rng.permutation(chosen)
+    n = len(chosen)
+    angle = rng.uniform(0.0, np.pi, n)
+    length_m = rng.uniform(*rows.length_range_m, n)
+    radius_m = 0.5 * rng.uniform(*diameter_range_m, n)
+    gap_m = rng.uniform(*rows.gap_range_m, n)
+    lo, hi = np.asarray(arena.obstacle_min_m), np.asarray(arena.obstacle_max_m)
+    kept = np.ones(len(cyl), dtype=bool)
+    kept[chosen] = False
+    settled = [cyl[kept]]
+    for k, i in enumerate(chosen):
+        step_m = 2.0 * radius_m[k] + gap_m[k]
+        poles = max(round((length_m[k] - 2.0 * radius_m[k]) / step_m) + 1, 1)
+        along_m = (np.arange(poles) - 0.5 * (poles - 1)) * step_m
+        centres = cyl[i, :2] + along_m[:, None] * np.array([np.cos(angle[k]), np.sin(angle[k])])
+        ok = (clear_of_cylinders(centres, np.concatenate(settled), radius_m[k] + arena.min_gap_m)
+              & np.all((centres >= lo) & (centres <= hi), axis=1))
+        start, stop = _longest_run(ok)
+        if stop - start >= rows.min_poles:
+            settled.append(np.column_stack([centres[start:stop], np.full(stop - start, radius_m[k])]))
+        else:
+            settled.append(cyl[i:i + 1])
+    return np.concatenate(settled)
+
+
+def _layout(preset: str, radius_m: float, seed: int, arena: ArenaConfig, rows: PoleRowConfig | None = None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One candidate layout: cylinders (K, 3), start (3,), goal (3,)."""
     spec = scene_preset(preset)
-    poisson_ss, diameter_ss, order_ss, endpoint_ss = np.random.SeedSequence(seed).spawn(4)
+    # Child i of a SeedSequence depends on i only, so the fifth child (rows) leaves the other four unchanged.
+    poisson_ss, diameter_ss, order_ss, endpoint_ss, rows_ss = np.random.SeedSequence(seed).spawn(5)
     engine = qmc.PoissonDisk(d=2, radius=radius_m, l_bounds=arena.obstacle_min_m, u_bounds=arena.obstacle_max_m,
                              rng=np.random.default_rng(poisson_ss))
     centres = _enforce_spacing(np.asarray(engine.fill_space(), dtype=np.float64).reshape(-1, 2), radius_m)
@@ -449,18 +505,23 @@ def _layout(preset: str, radius_m: float, seed: int, arena: ArenaConfig) -> tupl
     order = np.random.default_rng(order_ss).permutation(len(centres))
     radii, keep = _fit_radii(centres, radii, order, arena.min_gap_m, 0.5 * low_m)
     cyl = np.column_stack([centres, radii])[keep]
+    if rows is not None and rows.fraction > 0:
+        cyl = _pole_rows(cyl, rows, spec.diameter_range_m, arena, np.random.default_rng(rows_ss))
     start, goal, cyl = _place_endpoints(cyl, arena, np.random.default_rng(endpoint_ss))
     return cyl, start, goal
 
 
 def generate_scene(preset: str, radius_m: float, seed: int, *, arena: ArenaConfig = DEFAULT_ARENA,
-                   body_radius_m: float = AirframeConfig.body_radius_m, max_attempts: int = 50) -> Scene:
+                   body_radius_m: float = AirframeConfig.body_radius_m, max_attempts: int = 50,
+                   rows: PoleRowConfig | None = None) -> Scene:
     """Generate a solvable garage scene, deterministically.
 
     Centres come from Poisson-disk sampling (minimum spacing ``radius_m``) over the obstacle area, diameters
     uniformly from the preset's range; cylinders are then shrunk or dropped to keep ``arena.min_gap_m``
     between surfaces, start and goal are drawn with ``arena.endpoint_clearance_m`` clearance, and the layout
     must have a collision-free path (:func:`shortest_path`). Attempt ``k > 0`` uses ``derive_seed(seed, k)``.
+    ``rows`` (a training-pool option) replaces some cylinders by rows of poles before start and goal are
+    drawn; ``None`` or fraction 0 gives the same scene as without it.
 
     Raises:
         ConfigError: for an unknown preset (a ValueError).
@@ -482,7 +543,7 @@ def generate_scene(preset: str, radius_m: float, seed: int, *, arena: ArenaConfi
         raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
     for attempt in range(max_attempts):
         cyl, start, goal = _layout(preset, float(radius_m), int(seed) if attempt == 0 else derive_seed(seed, attempt),
-                                   arena)
+                                   arena, rows)
         length = shortest_path_length_m(cyl, start, goal, arena=arena, body_radius_m=body_radius_m)
         if length is not None:
             return Scene(cylinders_m=cyl, room_min_m=arena.room_min_m, room_max_m=arena.room_max_m,
@@ -508,8 +569,10 @@ def pool_radii_m(cfg: Config, count: int, seed: int) -> np.ndarray:
                      for i in range(int(count))])
 
 
-def generate_pool(cfg: Config, count: int, seed: int, *, progress: bool = False) -> list[Scene]:
-    """``count`` scenes of ``cfg.scene.preset``, each at its radius from :func:`pool_radii_m`.
+def generate_pool(cfg: Config, count: int, seed: int, *, progress: bool = False,
+                  rows: PoleRowConfig | None = None) -> list[Scene]:
+    """``count`` scenes of ``cfg.scene.preset``, each at its radius from :func:`pool_radii_m`, with ``rows``
+    passed on to :func:`generate_scene`.
 
     Scene ``i`` uses seed ``derive_seed(seed, "scene-pool", i)``, so pools are reproducible and a pool's
     prefix does not depend on ``count``. ``progress`` shows a rich progress bar on stderr.
@@ -525,5 +588,6 @@ def generate_pool(cfg: Config, count: int, seed: int, *, progress: bool = False)
 
         items = track(items, description=f"scenes ({cfg.scene.preset})", console=Console(stderr=True))
     return [generate_scene(cfg.scene.preset, float(r), s, arena=cfg.arena,
-                           body_radius_m=cfg.airframe.body_radius_m, max_attempts=cfg.scene.max_attempts)
+                           body_radius_m=cfg.airframe.body_radius_m, max_attempts=cfg.scene.max_attempts,
+                           rows=rows)
             for s, r in items]

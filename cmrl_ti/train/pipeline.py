@@ -169,11 +169,11 @@ class Pipeline:
         if self.ranks.main:
             atomic_write_text(self.run_file, json.dumps(run, indent=2, sort_keys=True, default=float) + "\n")
 
-    def _make_pool(self, cfg: Config):
+    def _make_pool(self, cfg: Config, rows=None):
         from ..sim.scene import generate_pool
         from ..sim.scene_batch import pack_scenes
 
-        return pack_scenes(generate_pool(cfg, cfg.scene.pool_size, cfg.seed), self.device)
+        return pack_scenes(generate_pool(cfg, cfg.scene.pool_size, cfg.seed, rows=rows), self.device)
 
     def pool(self):
         """The training scene pool (nominal preset unless configured otherwise), packed on the device."""
@@ -182,17 +182,17 @@ class Pipeline:
         return self._pool
 
     def final_pool(self):
-        """The final stage's pool: ``train.final_radius_range_m`` in place of the scene's radius range (the same
-        pool as stages 1-2 when that is None).
+        """The final stage's pool: ``train.final_radius_range_m`` in place of the scene's radius range, and
+        ``train.final_rows`` (the same pool as stages 1-2 when the range is None and the rows' fraction 0).
         """
-        rng = self.cfg.train.final_radius_range_m
-        if rng is None:
+        rng, rows = self.cfg.train.final_radius_range_m, self.cfg.train.final_rows
+        if rng is None and rows.fraction == 0:
             return self.pool()
         if self._final_pool is None:
             import dataclasses
 
-            self._final_pool = self._make_pool(
-                dataclasses.replace(self.cfg, scene=dataclasses.replace(self.cfg.scene, radius_range_m=rng)))
+            scene = self.cfg.scene if rng is None else dataclasses.replace(self.cfg.scene, radius_range_m=rng)
+            self._final_pool = self._make_pool(dataclasses.replace(self.cfg, scene=scene), rows=rows)
         return self._final_pool
 
     def eval_plan(self):
