@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial.distance import pdist, squareform
 
 from cmrl_ti.config import SCENE_PRESETS, ArenaConfig, Config, ConfigError, SceneConfig, scene_preset
@@ -302,3 +303,36 @@ def test_density_range_pool_honours_its_range():
         assert np.all(pool_radii_m(dataclasses.replace(Config(), scene=scene), 5, seed=1) == radius)
     with pytest.raises(ConfigError, match="radius_range_m"):
         SceneConfig(radius_range_m=(4.0, 2.0))
+
+
+def test_pole_rows_are_nominal_poles_in_walls_that_keep_the_min_gap_to_everything_else():
+    from cmrl_ti.config import PoleRowConfig
+
+    rows = PoleRowConfig(fraction=0.3, length_range_m=(1.0, 5.0), gap_range_m=(0.05, 0.2))
+    cfg = dataclasses.replace(Config(), scene=SceneConfig(radius_range_m=(1.6, 4.0)))
+    plain, walled = generate_pool(cfg, 4, seed=3), generate_pool(cfg, 4, seed=3, rows=rows)
+    assert generate_pool(cfg, 4, seed=3, rows=PoleRowConfig(fraction=0.0)) == plain  # fraction 0: no change
+    low, high = scene_preset("nominal").diameter_range_m
+    for scene in walled:
+        cyl = scene.cylinders_m
+        assert np.all((2 * cyl[:, 2] >= low - 1e-12) & (2 * cyl[:, 2] <= high + 1e-12))  # nominal diameters only
+        gap = squareform(pdist(cyl[:, :2])) - cyl[:, 2, None] - cyl[None, :, 2]
+        np.fill_diagonal(gap, np.inf)
+        close = gap < ARENA.min_gap_m
+        # pairs closer than the arena's gap only inside a row: a connected group of at least min_poles poles of
+        # one diameter on a straight line, neighbours a gap from the row's range apart
+        groups, labels = connected_components(close, directed=False)
+        sizes = np.bincount(labels, minlength=groups)
+        assert (sizes > 1).sum() > 0
+        for g in np.flatnonzero(sizes > 1):
+            members = np.flatnonzero(labels == g)
+            assert len(members) >= rows.min_poles
+            assert np.allclose(cyl[members, 2], cyl[members[0], 2])
+            centred = cyl[members, :2] - cyl[members, :2].mean(axis=0)
+            assert np.linalg.svd(centred, compute_uv=False)[1] < 1e-6  # collinear
+            nearest = gap[np.ix_(members, members)].min(axis=1)
+            assert np.all((nearest >= 0.05 - 1e-9) & (nearest <= 0.2 + 1e-9))
+        assert scene.num_cylinders > 0 and scene.shortest_path_m >= scene.straight_line_m
+    assert sum(s.num_cylinders for s in walled) > sum(s.num_cylinders for s in plain)  # a row has several poles
+    with pytest.raises(ConfigError, match="fraction"):
+        PoleRowConfig(fraction=1.5)
