@@ -334,5 +334,11 @@ def test_pole_rows_are_nominal_poles_in_walls_that_keep_the_min_gap_to_everythin
             assert np.all((nearest >= 0.05 - 1e-9) & (nearest <= 0.2 + 1e-9))
         assert scene.num_cylinders > 0 and scene.shortest_path_m >= scene.straight_line_m
     assert sum(s.num_cylinders for s in walled) > sum(s.num_cylinders for s in plain)  # a row has several poles
+    # scene_share: only that share of the pool gets rows, the rest are the plain layouts
+    half = generate_pool(cfg, 12, seed=3, rows=dataclasses.replace(rows, scene_share=0.5))
+    plain12 = generate_pool(cfg, 12, seed=3)
+    same = [a == b for a, b in zip(half, plain12)]
+    assert 0 < sum(same) < 12
+    assert generate_pool(cfg, 4, seed=3, rows=dataclasses.replace(rows, scene_share=0.0)) == plain
     with pytest.raises(ConfigError, match="fraction"):
         PoleRowConfig(fraction=1.5)

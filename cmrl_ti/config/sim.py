@@ -166,6 +166,9 @@ class PoleRowConfig:
 
     fraction: float = 0.0
     """Share of a layout's cylinders that become rows."""
+    scene_share: float = 1.0
+    """Share of the pool's scenes that get rows at all (the others stay plain layouts, which keeps easy
+    scenes in the pool; E11 in ``docs/experiments.md``)."""
     length_range_m: tuple[float, float] = (1.0, 5.0)
     """Each row's drawn length (end centre to end centre plus one diameter) is uniform in this range."""
     gap_range_m: tuple[float, float] = (0.05, 0.2)
@@ -175,6 +178,7 @@ class PoleRowConfig:
 
     def __post_init__(self) -> None:
         check(0 <= self.fraction <= 1, "fraction", f"must be in [0, 1], got {self.fraction}")
+        check(0 <= self.scene_share <= 1, "scene_share", f"must be in [0, 1], got {self.scene_share}")
         for name in ("length_range_m", "gap_range_m"):
             lo, hi = getattr(self, name)
             check(0 < lo <= hi, name, f"need 0 < low <= high, got {getattr(self, name)}")

@@ -571,8 +571,8 @@ def pool_radii_m(cfg: Config, count: int, seed: int) -> np.ndarray:
 
 def generate_pool(cfg: Config, count: int, seed: int, *, progress: bool = False,
                   rows: PoleRowConfig | None = None) -> list[Scene]:
-    """``count`` scenes of ``cfg.scene.preset``, each at its radius from :func:`pool_radii_m`, with ``rows``
-    passed on to :func:`generate_scene`.
+    """``count`` scenes of ``cfg.scene.preset``, each at its radius from :func:`pool_radii_m`; ``rows`` goes
+    to :func:`generate_scene` for a ``rows.scene_share`` of them (scene ``i`` draws from its own generator).
 
     Scene ``i`` uses seed ``derive_seed(seed, "scene-pool", i)``, so pools are reproducible and a pool's
     prefix does not depend on ``count``. ``progress`` shows a rich progress bar on stderr.
@@ -581,7 +581,10 @@ def generate_pool(cfg: Config, count: int, seed: int, *, progress: bool = False,
         raise ValueError(f"count must be an integer >= 0, got {count!r}")
     seeds = [derive_seed(seed, "scene-pool", i) for i in range(int(count))]
     radii = pool_radii_m(cfg, int(count), seed)
-    items: Any = list(zip(seeds, radii))
+    with_rows = [rows is not None and rows.fraction > 0
+                 and np.random.default_rng(derive_seed(seed, "pool-rows", i)).random() < rows.scene_share
+                 for i in range(int(count))]
+    items: Any = list(zip(seeds, radii, with_rows))
     if progress:
         from rich.console import Console
         from rich.progress import track
@@ -589,5 +592,5 @@ def generate_pool(cfg: Config, count: int, seed: int, *, progress: bool = False,
         items = track(items, description=f"scenes ({cfg.scene.preset})", console=Console(stderr=True))
     return [generate_scene(cfg.scene.preset, float(r), s, arena=cfg.arena,
                            body_radius_m=cfg.airframe.body_radius_m, max_attempts=cfg.scene.max_attempts,
-                           rows=rows)
-            for s, r in items]
+                           rows=rows if w else None)
+            for s, r, w in items]
