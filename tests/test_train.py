@@ -348,3 +348,18 @@ def test_final_stage_pool_uses_its_own_density_range(rt, tmp_path):
     same = Pipeline(load_config(None, ["scene.pool_size=12", "train.final_radius_range_m=null"]), "cmrl",
                     tmp_path / "run2", device=rt.torch_device, progress=False)
     assert same.final_pool() is same.pool()
+
+
+def test_final_stage_pool_gets_pole_rows_and_stages_1_2_do_not(rt, tmp_path):
+    """train.final_rows reaches the final pool only; the stage keys (shared stages 1-3) do not depend on it."""
+    from cmrl_ti.train.pipeline import Pipeline, stage_keys
+
+    rows = ["train.final_rows.fraction=0.3", "train.final_rows.scene_share=1.0"]
+    cfg = load_config(None, ["scene.pool_size=6", "train.final_radius_range_m=null", *rows])
+    pipe = Pipeline(cfg, "cmrl", tmp_path / "run", device=rt.torch_device, progress=False)
+    plain = load_config(None, ["scene.pool_size=6", "train.final_radius_range_m=null"])
+    assert stage_keys(cfg) == stage_keys(plain)
+    first, final = pipe.pool().scenes, pipe.final_pool().scenes
+    assert first == Pipeline(plain, "cmrl", tmp_path / "run2", device=rt.torch_device, progress=False).pool().scenes
+    assert [s.radius_m for s in final] == [s.radius_m for s in first]  # same densities, rows added
+    assert sum(s.num_cylinders for s in final) > sum(s.num_cylinders for s in first)
