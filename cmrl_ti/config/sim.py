@@ -160,8 +160,9 @@ class PoleRowConfig:
 
     A fraction of a layout's cylinders is replaced, each by a straight row of poles centred on it, in a random
     direction, with one diameter per row from the preset's range and surface gaps narrower than the drone.
-    The row keeps ``arena.min_gap_m`` to every other cylinder (its ends are dropped until it fits; a row of
-    fewer than ``min_poles`` stays the single cylinder). Fraction 0 (the default) changes nothing.
+    The row keeps ``arena.min_gap_m`` to every other cylinder: only its longest run of consecutive poles that
+    are clear of everything else (and inside the obstacle area) stays, and a run shorter than ``min_poles``
+    leaves the single cylinder. Fraction 0 (the default) changes nothing.
     """
 
     fraction: float = 0.0

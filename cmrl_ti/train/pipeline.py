@@ -35,7 +35,7 @@ from typing import Any
 import torch
 
 from ..agent.actor import Actor, ActorPolicy
-from ..config import Config
+from ..config import Config, PoleRowConfig
 from ..config.io import save_yaml, to_dict
 from ..fileio import atomic_write_text
 from ..progress import progress_bar
@@ -169,7 +169,7 @@ class Pipeline:
         if self.ranks.main:
             atomic_write_text(self.run_file, json.dumps(run, indent=2, sort_keys=True, default=float) + "\n")
 
-    def _make_pool(self, cfg: Config, rows=None):
+    def _make_pool(self, cfg: Config, rows: PoleRowConfig | None = None):
         from ..sim.scene import generate_pool
         from ..sim.scene_batch import pack_scenes
 
