@@ -345,7 +345,8 @@ def test_final_stage_pool_uses_its_own_density_range(rt, tmp_path):
     assert min(first) >= 2.0 and max(first) <= 4.0 and max(first) > 2.0
     assert min(final) >= 1.6 and max(final) <= 2.0
     assert all(s.preset == "nominal" for s in pipe.final_pool().scenes)
-    same = Pipeline(load_config(None, ["scene.pool_size=12", "train.final_radius_range_m=null"]), "cmrl",
+    no_departure = ["scene.pool_size=12", "train.final_radius_range_m=null", "train.final_rows.fraction=0"]
+    same = Pipeline(load_config(None, no_departure), "cmrl",
                     tmp_path / "run2", device=rt.torch_device, progress=False)
     assert same.final_pool() is same.pool()
 
@@ -357,7 +358,7 @@ def test_final_stage_pool_gets_pole_rows_and_stages_1_2_do_not(rt, tmp_path):
     rows = ["train.final_rows.fraction=0.3", "train.final_rows.scene_share=1.0"]
     cfg = load_config(None, ["scene.pool_size=6", "train.final_radius_range_m=null", *rows])
     pipe = Pipeline(cfg, "cmrl", tmp_path / "run", device=rt.torch_device, progress=False)
-    plain = load_config(None, ["scene.pool_size=6", "train.final_radius_range_m=null"])
+    plain = load_config(None, ["scene.pool_size=6", "train.final_radius_range_m=null", "train.final_rows.fraction=0"])
     assert stage_keys(cfg) == stage_keys(plain)
     first, final = pipe.pool().scenes, pipe.final_pool().scenes
     assert first == Pipeline(plain, "cmrl", tmp_path / "run2", device=rt.torch_device, progress=False).pool().scenes

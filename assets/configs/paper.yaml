@@ -6,6 +6,8 @@ scene:
 train:
   eval_protocol: training       # periodic evaluation in nominal layouts at 3.5 m only (defaults: 2.0-3.5 m)
   final_radius_range_m: null    # the final stage flies the same pool as stage 1 (defaults: 1.6-4.0 m)
+  final_rows:                   # no rows of poles in the final pool (defaults: 30 % of the cylinders in half the scenes)
+    fraction: 0.0
   final:
     select: last                # export the last actor (defaults: the best validation checkpoint)
   coverage:                     # stage 2 records the initial policy alone (defaults: noise, yaw, wall flights)

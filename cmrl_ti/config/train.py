@@ -167,9 +167,11 @@ class TrainConfig:
     ``scene.radius_range_m``); None: the same pool as stages 1-2. Departure from the paper, measured in
     ``docs/experiments.md`` (E6): denser layouts for the final policy (free gaps down to about 1.1 m) lift
     extra-large by 0.06-0.12; stages 1-2 keep 2.0-4.0 m, where the random-encoder policy still learns."""
-    final_rows: PoleRowConfig = field(default_factory=PoleRowConfig)
+    final_rows: PoleRowConfig = field(default_factory=lambda: PoleRowConfig(fraction=0.3, scene_share=0.5))
     """Rows of nominal poles in the final stage's pool (wide obstacles with nominal-size parts, see
-    :class:`~cmrl_ti.config.PoleRowConfig`); fraction 0: none, as in the paper."""
+    :class:`~cmrl_ti.config.PoleRowConfig`): 30 % of the cylinders in half the scenes. Departure from the
+    paper (none there; ``paper.yaml`` sets fraction 0), measured in ``docs/experiments.md`` (E11b, v3): it
+    lifts mixed and extra-large for every variant; rows in every scene (E11) teach hovering."""
     eval_seed: int = 10_000
     """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
     eval_protocol: str = "validation"

@@ -95,24 +95,24 @@ represent:
     min_jump_ratio: 0.1
     snap_radius_px: 2
   vae:
-    latent_dim: 64
-    lambda_kl: 1.0
     learning_rate: 0.001
     batch_size: 64
     max_epochs: 40
     time_budget_s: 720.0
     patience: 3
+    latent_dim: 64
+    lambda_kl: 1.0
     val_fraction: 0.1
   memory:
-    hidden_dim: 256
-    horizon_steps: 10
-    sequence_length: 32
-    carry_state: true
     learning_rate: 0.001
     batch_size: 32
     max_epochs: 40
     time_budget_s: 720.0
     patience: 3
+    hidden_dim: 256
+    horizon_steps: 10
+    sequence_length: 32
+    carry_state: true
 train:
   ppo:
     actor_hidden_dims:
@@ -162,6 +162,16 @@ train:
   final_radius_range_m:
   - 1.6
   - 4.0
+  final_rows:
+    fraction: 0.3
+    scene_share: 0.5
+    length_range_m:
+    - 1.0
+    - 5.0
+    gap_range_m:
+    - 0.05
+    - 0.2
+    min_poles: 3
   eval_seed: 10000
   eval_protocol: validation
 deploy:
