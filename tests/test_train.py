@@ -346,8 +346,7 @@ def test_final_stage_pool_uses_its_own_density_range(rt, tmp_path):
     assert min(final) >= 1.6 and max(final) <= 2.0
     assert all(s.preset == "nominal" for s in pipe.final_pool().scenes)
     no_departure = ["scene.pool_size=12", "train.final_radius_range_m=null", "train.final_rows.fraction=0"]
-    same = Pipeline(load_config(None, no_departure), "cmrl",
-                    tmp_path / "run2", device=rt.torch_device, progress=False)
+    same = Pipeline(load_config(None, no_departure), "cmrl", tmp_path / "run2", device=rt.torch_device, progress=False)
     assert same.final_pool() is same.pool()
 
 

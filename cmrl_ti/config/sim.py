@@ -162,7 +162,8 @@ class PoleRowConfig:
     direction, with one diameter per row from the preset's range and surface gaps narrower than the drone.
     The row keeps ``arena.min_gap_m`` to every other cylinder: only its longest run of consecutive poles that
     are clear of everything else (and inside the obstacle area) stays, and a run shorter than ``min_poles``
-    leaves the single cylinder. Fraction 0 (the default) changes nothing.
+    leaves the single cylinder. Fraction 0 (this class's default) changes nothing; ``train.final_rows``
+    defaults to fraction 0.3 in half the scenes.
     """
 
     fraction: float = 0.0
