@@ -159,8 +159,8 @@ class TrainConfig:
     """Stage 2: environments flown in parallel while recording."""
     coverage: CoverageConfig = field(default_factory=CoverageConfig)
     """Stage 2: the mix of episode kinds (noise, yaw offsets, wall flights)."""
-    final: PolicyStageConfig = field(default_factory=lambda: PolicyStageConfig(max_iterations=250, select="best"))
-    """Stage 4, trained frozen encoder, PPO from scratch (250 iterations, 3.1 M steps); the exported actor is
+    final: PolicyStageConfig = field(default_factory=lambda: PolicyStageConfig(max_iterations=500, select="best"))
+    """Stage 4, trained frozen encoder, PPO from scratch (500 iterations, 6.1 M steps); the exported actor is
     the best evaluated one."""
     final_radius_range_m: tuple[float, float] | None = (1.6, 4.0)
     """Poisson radii of the final stage's pool (nominal diameters; each scene draws one, as

@@ -154,7 +154,7 @@ train:
     - 7.5
     - 9.3
   final:
-    max_iterations: 250
+    max_iterations: 500
     stop_success: null
     eval_every: 25
     checkpoint_every: 10
