@@ -6,10 +6,17 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from cmrl_ti.progress import progress_bar
 
 from .common import CommandError, build_config, config_options, output_dir, output_file
+
+if TYPE_CHECKING:
+    import torch
+
+    from cmrl_ti.agent.base import Policy
+    from cmrl_ti.config import Config
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,6 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-envs", type=int, default=4096, help="flights flown in parallel (default 4096)")
     p.add_argument("--plan-cache", default=None, metavar="DIR",
                    help="cache of layouts, endpoints and shortest paths (default ~/.cache/cmrl_ti/plans; 'off')")
+    p.add_argument("--sampling", choices=("point", "footprint"), default=None,
+                   help="render depth this way for every policy, also one trained with the other sampling (a "
+                        "sensor stress test: with point, a pole thinner than a pixel shows in some frames only); "
+                        "default: the configuration's, which each policy must match")
     p.add_argument("--out", help="output folder, e.g. results/NAME")
     p.set_defaults(func=run)
     esub = p.add_subparsers(dest="eval_command", required=False, metavar="[repr]")
@@ -47,6 +58,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--seed", type=int, default=0, help="seed of the thin-obstacle frames")
     r.add_argument("--out", help="also write the report as JSON here")
     r.set_defaults(func=run_repr)
+
+
+def with_sampling(cfg: Config, sampling: str | None) -> Config:
+    """``cfg`` with its camera's depth sampling set to ``sampling`` (unchanged for ``None``)."""
+    from dataclasses import replace
+
+    return cfg if sampling is None else replace(cfg, camera=replace(cfg.camera, sampling=sampling))
+
+
+def policies_for(args: argparse.Namespace, cfg: Config, device: torch.device) -> list[str | tuple[str, Policy]]:
+    """The policies to fly: their names, or, under ``--sampling``, loaded with the sampling check off."""
+    if args.sampling is None:
+        return list(args.policy)
+    from cmrl_ti.agent.loading import load_policy
+
+    return [(spec, load_policy(spec, cfg, device, check_sampling=False)) for spec in args.policy]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -65,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
                         ("--batch-envs", args.batch_envs)):
         if value is not None and value < 1:
             raise CommandError(f"{name} must be >= 1, got {value}")
-    cfg = build_config(args)
+    cfg = with_sampling(build_config(args), args.sampling)
     for spec in args.policy:  # fail before any work on a bad policy folder
         if "/" in spec and not spec.startswith("baseline/"):
             read_manifest(spec)
@@ -93,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
         tasks = {p: bar.add_task(f"flying {p}", total=plan.size) for p in args.policy}
         from cmrl_ti.evaluate.runner import evaluate
 
-        rows, samples, timing = evaluate(args.policy, plan, cfg, rt.torch_device, batch_envs=args.batch_envs,
+        rows, samples, timing = evaluate(policies_for(args, cfg, rt.torch_device), plan, cfg, rt.torch_device,
+                                         batch_envs=args.batch_envs,
                                          progress=lambda p, k: bar.advance(tasks[p], k))
     timing.update(plan.timing_s)
     timing["wall_s"] = time.perf_counter() - t0
@@ -123,7 +151,8 @@ def run_single_obstacle(args: argparse.Namespace, cfg, rt, console) -> int:
     sop = build_single_obstacle_plan(cfg, flights=args.flights or 2, seed=args.seed)
     with progress_bar(console=console, info=False) as bar:
         tasks = {p: bar.add_task(f"flying {p}", total=sop.plan.size) for p in args.policy}
-        rows, _, _ = evaluate(args.policy, sop.plan, cfg, rt.torch_device, batch_envs=args.batch_envs,
+        rows, _, _ = evaluate(policies_for(args, cfg, rt.torch_device), sop.plan, cfg, rt.torch_device,
+                              batch_envs=args.batch_envs,
                               samples_per_preset=0, progress=lambda p, k: bar.advance(tasks[p], k))
     summary = summarize_single_obstacle(sop, rows, args.policy)
     paths = write_single_obstacle(Path(args.out), summary, rows)

@@ -157,6 +157,37 @@ def test_policy_folder_missing_or_for_another_camera_is_refused(rt, tmp_path):
         load_policy(str(folder), cfg.with_profile("paper"))
 
 
+def test_other_depth_sampling_is_refused_unless_asked_for(rt, tmp_path, capsys):
+    from dataclasses import replace
+
+    from cmrl_ti.agent.base import PolicyError
+    from cmrl_ti.agent.loading import load_policy
+    from cmrl_ti.agent.manifest import write_manifest
+    from cmrl_ti.cli.main import main
+
+    cfg = Config()
+    assert cfg.camera.sampling == "footprint"
+    folder = tmp_path / "footprint-policy"
+    folder.mkdir()
+    write_manifest(folder, name="x", kind="reactive", camera=cfg.camera)
+    point = replace(cfg, camera=replace(cfg.camera, sampling="point"))
+    with pytest.raises(PolicyError, match="footprint sampling.*point sampling.*--set camera.sampling=footprint"):
+        load_policy(str(folder), point)
+    assert load_policy(str(folder), point, check_sampling=False).name == str(folder)
+    paper = replace(point, camera=replace(point.camera, width_px=32))
+    with pytest.raises(PolicyError, match="trained for camera profile"):  # only the sampling may differ
+        load_policy(str(folder), paper, check_sampling=False)
+    argv = ["eval", "--policy", str(folder), "--envs", "ultra-small", "--repetitions", "1", "--flights", "2",
+            "--set", "episode.max_episode_s=5"]
+    assert main([*argv, "--set", "camera.sampling=point", "--out", str(tmp_path / "refused")]) == 2
+    assert "--set camera.sampling=footprint" in capsys.readouterr().err
+    assert not (tmp_path / "refused").exists()  # nothing written for a refused policy
+    assert main([*argv, "--sampling", "point", "--out", str(tmp_path / "stress")]) == 0
+    summary = json.loads((tmp_path / "stress" / "results.json").read_text())
+    assert summary["camera"]["sampling"] == "point"
+    assert "point sampling" in (tmp_path / "stress" / "table.md").read_text()
+
+
 def test_eval_cli_writes_every_output_deterministically(rt, tmp_path, capsys):
     from cmrl_ti.cli.main import main
     from cmrl_ti.evaluate.report import validate_results

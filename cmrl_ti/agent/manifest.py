@@ -95,17 +95,23 @@ def check_camera_record(folder: str | Path, manifest: dict[str, Any]) -> None:
                               f"{', '.join(f'{k}={record[k]!r}' for k in bad)}; re-export the policy")
 
 
-def check_camera(manifest: dict[str, Any], camera: CameraConfig, where: str) -> None:
-    """Refuse a policy trained for another camera, saying which profile it needs."""
+def check_camera(manifest: dict[str, Any], camera: CameraConfig, where: str, *, check_sampling: bool = True) -> None:
+    """Refuse a policy trained for another camera, saying which profile it needs.
+
+    ``check_sampling=False`` accepts a different depth sampling (``point`` / ``footprint``): the image keeps its
+    size, field of view and range, so the policy runs, on a sensor it was not trained with (a stress test).
+    """
     want = manifest["camera"]
     have = camera_signature(camera)
     bad = [k for k in CAMERA_KEYS if k not in want or float(want[k]) != float(have[k])]
-    if "sampling" in want and want["sampling"] != camera.sampling:
+    if check_sampling and "sampling" in want and want["sampling"] != camera.sampling:
         bad.append("sampling")
     if bad:
         raise PolicyError(
             f"policy {where} was trained for camera profile {want.get('profile')!r} "
             f"({want.get('width_px')}x{want.get('height_px')}, {want.get('hfov_deg')} deg, "
-            f"{want.get('max_range_m')} m); this run uses {have['profile']!r} "
-            f"({have['width_px']}x{have['height_px']}, {have['hfov_deg']} deg, {have['max_range_m']} m): "
-            f"pass --profile {want.get('profile')}")
+            f"{want.get('max_range_m')} m, {want.get('sampling', 'unrecorded')} sampling); this run uses "
+            f"{have['profile']!r} ({have['width_px']}x{have['height_px']}, {have['hfov_deg']} deg, "
+            f"{have['max_range_m']} m, {have['sampling']} sampling): pass "
+            + (f"--set camera.sampling={want['sampling']} (cmrl eval --sampling {have['sampling']} flies it anyway, "
+               "as a sensor stress test)" if bad == ["sampling"] else f"--profile {want.get('profile')}"))

@@ -292,6 +292,9 @@ def format_table(summary: dict) -> str:
                f"{proto['flights']} flights per layout and radius. Success rate: mean ± population std over "
                "repetitions of the per-repetition success rate averaged over radii; average speed over successful "
                "flights; best per row in bold.")
+    camera = summary.get("camera") or {}
+    if "sampling" in camera:
+        caption += f" Depth {camera.get('width_px')} × {camera.get('height_px')} px, {camera['sampling']} sampling."
     return "\n".join(_markdown(header, body)) + "\n\n" + caption + "\n"
 
 
