@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from cmrl_ti import runtime
-    from cmrl_ti.agent.manifest import camera_signature, read_manifest
+    from cmrl_ti.agent.manifest import camera_signature, check_camera, read_manifest
     from cmrl_ti.evaluate.metrics import summarize
     from cmrl_ti.evaluate.protocol import build_plan, make_protocol, parse_presets
     from cmrl_ti.sim.plans import plan_for_scene
@@ -93,9 +93,9 @@ def run(args: argparse.Namespace) -> int:
         if value is not None and value < 1:
             raise CommandError(f"{name} must be >= 1, got {value}")
     cfg = with_sampling(build_config(args), args.sampling)
-    for spec in args.policy:  # fail before any work on a bad policy folder
+    for spec in args.policy:  # fail before any work (layouts can take minutes) on a bad policy folder
         if "/" in spec and not spec.startswith("baseline/"):
-            read_manifest(spec)
+            check_camera(read_manifest(spec), cfg.camera, spec, check_sampling=args.sampling is None)
     scene = Scene.load(args.scene) if args.scene else None
     protocol = scene is None and args.protocol != "single-obstacle"  # a named protocol's layouts, cached
     spec = make_protocol(args.protocol, parse_presets(args.envs), args.seed, repetitions=args.repetitions,

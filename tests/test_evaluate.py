@@ -178,10 +178,11 @@ def test_other_depth_sampling_is_refused_unless_asked_for(rt, tmp_path, capsys):
     with pytest.raises(PolicyError, match="trained for camera profile"):  # only the sampling may differ
         load_policy(str(folder), paper, check_sampling=False)
     argv = ["eval", "--policy", str(folder), "--envs", "ultra-small", "--repetitions", "1", "--flights", "2",
-            "--set", "episode.max_episode_s=5"]
+            "--set", "episode.max_episode_s=5", "--plan-cache", str(tmp_path / "plans")]
     assert main([*argv, "--set", "camera.sampling=point", "--out", str(tmp_path / "refused")]) == 2
     assert "--set camera.sampling=footprint" in capsys.readouterr().err
     assert not (tmp_path / "refused").exists()  # nothing written for a refused policy
+    assert not list((tmp_path / "plans").glob("*"))  # refused before any layout was built
     assert main([*argv, "--sampling", "point", "--out", str(tmp_path / "stress")]) == 0
     summary = json.loads((tmp_path / "stress" / "results.json").read_text())
     assert summary["camera"]["sampling"] == "point"
