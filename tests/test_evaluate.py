@@ -174,9 +174,9 @@ def test_other_depth_sampling_is_refused_unless_asked_for(rt, tmp_path, capsys):
     with pytest.raises(PolicyError, match="footprint sampling.*point sampling.*--set camera.sampling=footprint"):
         load_policy(str(folder), point)
     assert load_policy(str(folder), point, check_sampling=False).name == str(folder)
-    paper = replace(point, camera=replace(point.camera, width_px=32))
+    narrow = replace(point, camera=replace(point.camera, width_px=32))
     with pytest.raises(PolicyError, match="trained for camera profile"):  # only the sampling may differ
-        load_policy(str(folder), paper, check_sampling=False)
+        load_policy(str(folder), narrow, check_sampling=False)
     argv = ["eval", "--policy", str(folder), "--envs", "ultra-small", "--repetitions", "1", "--flights", "2",
             "--set", "episode.max_episode_s=5", "--plan-cache", str(tmp_path / "plans")]
     assert main([*argv, "--set", "camera.sampling=point", "--out", str(tmp_path / "refused")]) == 2
