@@ -76,10 +76,21 @@ class MemoryConfig(FitConfig):
     distribution. ``False``: independent windows from a zero state (the release's way)."""
     batch_size: int = 32
     """Sequences per batch."""
+    thin_weight: float = 0.0
+    """Extra loss weight of thin near structures (a departure from the paper's plain squared error, off at 0):
+    each target pixel that a grey closing of ``thin_width_px`` lifts by more than ``thin_step`` counts
+    ``1 + thin_weight`` times, in training and in the held-out loss (``represent/memory.py``)."""
+    thin_width_px: int = 5
+    """Odd window of the thin-structure mask: structures narrower than this many pixels are marked."""
+    thin_step: float = 0.05
+    """Least depth step of the thin-structure mask, in units of the max range (0.05 = 0.5 m at 10 m)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         check(self.hidden_dim >= 1, "hidden_dim", "must be >= 1")
+        check(self.thin_weight >= 0, "thin_weight", "must be >= 0")
+        check(self.thin_width_px >= 1 and self.thin_width_px % 2 == 1, "thin_width_px", "must be a positive odd number")
+        check(self.thin_step >= 0, "thin_step", "must be >= 0")
         check(self.horizon_steps >= 1, "horizon_steps", "must be >= 1")
         check(self.sequence_length > self.horizon_steps, "sequence_length", "must exceed horizon_steps")
 

@@ -5,6 +5,10 @@ two predicted latents, ``z~_{t-T}`` (the frame T steps ago) and ``z~_t`` (the cu
 by the frozen VAE decoder and compared with the corresponding (CA) target images (:func:`memory_loss`). The
 release's head had a third, untrained "future" output; it is left out. At policy time only ``h_t`` is used,
 carried from step to step and zeroed at episode start (:meth:`Memory.step`).
+
+Optionally (``thin_weight > 0``, a departure from the paper's plain sum of squared errors) the pixels of thin
+near structures weigh more in that loss (:func:`thin_obstacle_mask`): a far 1 cm pole is a few pixels of a
+64 x 64 frame even after the CA inflation, so it barely moves the summed error of a frame.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .checkpoint import read_checkpoint
@@ -78,14 +83,43 @@ def _check_frozen(decoder: Callable[[torch.Tensor], torch.Tensor]) -> None:
                          "(the paper trains the LSTM against a fixed decoder)")
 
 
-def _masked_sse(x_hat: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    sse = (x_hat - target).pow(2).reshape(mask.shape[0], -1).sum(1)
+def thin_obstacle_mask(target: torch.Tensor, width_px: int, min_step: float) -> torch.Tensor:
+    """Pixels of near structures narrower than ``width_px``: a black top-hat of normalised depth.
+
+    A grey closing (a ``width_px`` square max filter, then a min filter of the same size, with the border
+    replicated) fills every valley of depth narrower than the window, that is, every nearer structure that is
+    thinner than ``width_px`` pixels in some direction; a pixel is marked where the closing lifts it by more
+    than ``min_step``. Wide obstacles, walls and the floor's smooth gradient are left unmarked.
+
+    Args:
+        target: Normalised depth (near = small). Shape: (..., H, W).
+        width_px: Odd window size in pixels.
+        min_step: Least depth step to count, in normalised units (0.05 = 0.5 m at a 10 m range).
+
+    Returns:
+        Bool mask of the same shape.
+    """
+    if width_px < 1 or width_px % 2 == 0:
+        raise ValueError(f"width_px must be a positive odd number, got {width_px}")
+    h, w = target.shape[-2:]
+    x = target.reshape(-1, 1, h, w)
+    r = width_px // 2
+    dilated = F.max_pool2d(F.pad(x, (r, r, r, r), mode="replicate"), width_px, stride=1)
+    closed = -F.max_pool2d(F.pad(-dilated, (r, r, r, r), mode="replicate"), width_px, stride=1)
+    return ((closed - x) > min_step).reshape(target.shape)
+
+
+def _masked_sse(x_hat: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+                weight: torch.Tensor | None = None) -> torch.Tensor:
+    err = (x_hat - target).pow(2)
+    sse = (err if weight is None else err * weight).reshape(mask.shape[0], -1).sum(1)
     return (sse * mask).sum() / mask.sum().clamp_min(1)
 
 
 def memory_loss(decoder: Callable[[torch.Tensor], torch.Tensor], z_past: torch.Tensor, z_now: torch.Tensor,
                 target_past: torch.Tensor, target_now: torch.Tensor, past_valid_mask: torch.Tensor, *,
-                now_valid_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                now_valid_mask: torch.Tensor | None = None, thin_weight: float = 0.0, thin_width_px: int = 5,
+                thin_step: float = 0.05) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """L_LSTM = SSE(I_t, I^_t) + SSE(I_{t-T}, I^_{t-T}) (paper eq. for L_LSTM), with the past term masked.
 
     Both predicted latents are decoded by ``decoder`` (the VAE's ``decode``), whose parameters must be frozen:
@@ -102,6 +136,9 @@ def memory_loss(decoder: Callable[[torch.Tensor], torch.Tensor], z_past: torch.T
         target_now: Target images of step t, same shape.
         past_valid_mask: True where t - T lies inside the episode. Shape: (B, L) bool.
         now_valid_mask: True where step t exists (False on padding of short episodes); default all True.
+        thin_weight: Extra weight of the target's thin-structure pixels (:func:`thin_obstacle_mask` with
+            ``thin_width_px``, ``thin_step``): each such pixel's squared error counts ``1 + thin_weight`` times.
+            0 (the default) is the paper's loss.
 
     Returns:
         ``(total, past_term, now_term)``, scalars; ``total = past_term + now_term``.
@@ -118,9 +155,13 @@ def memory_loss(decoder: Callable[[torch.Tensor], torch.Tensor], z_past: torch.T
     now_mask = torch.ones_like(past_valid_mask) if now_valid_mask is None else now_valid_mask
     h, w = target_now.shape[-2:]
     x_hat = decoder(torch.cat([z_past, z_now], 0).reshape(2 * b * L, nz)).reshape(2, b * L, h, w)
-    past = _masked_sse(x_hat[0], target_past.reshape(b * L, h, w),
-                       (past_valid_mask & now_mask).reshape(-1).to(x_hat.dtype))
-    now = _masked_sse(x_hat[1], target_now.reshape(b * L, h, w), now_mask.reshape(-1).to(x_hat.dtype))
+    t_past, t_now = target_past.reshape(b * L, h, w), target_now.reshape(b * L, h, w)
+    w_past = w_now = None
+    if thin_weight > 0:
+        w_past, w_now = (1.0 + thin_weight * thin_obstacle_mask(t, thin_width_px, thin_step).to(x_hat.dtype)
+                         for t in (t_past, t_now))
+    past = _masked_sse(x_hat[0], t_past, (past_valid_mask & now_mask).reshape(-1).to(x_hat.dtype), w_past)
+    now = _masked_sse(x_hat[1], t_now, now_mask.reshape(-1).to(x_hat.dtype), w_now)
     return past + now, past, now
 
 

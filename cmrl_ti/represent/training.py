@@ -21,7 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -447,20 +447,24 @@ def _encode_all(vae: VAE, depth: torch.Tensor, max_range_m: float, flip: bool, d
 
 def _memory_batch(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tensor, tgt: torch.Tensor,
                   now_idx: torch.Tensor, past_idx: torch.Tensor, past_valid: torch.Tensor, now_valid: torch.Tensor,
-                  flip: torch.Tensor | None, max_range_m: float, device: torch.device, state=None):
-    """Loss of one batch of sequences (index arrays Shape: (B, L)) from ``state``: ``(total, past, now, state)``."""
+                  flip: torch.Tensor | None, max_range_m: float, device: torch.device, state=None,
+                  loss_kw: Mapping[str, Any] | None = None):
+    """Loss of one batch of sequences (index arrays Shape: (B, L)) from ``state``: ``(total, past, now, state)``.
+
+    ``loss_kw``: keyword options of :func:`memory_loss` (the thin-structure weighting)."""
     mu_seq = mu[now_idx] if flip is None else torch.where(flip.to(device)[:, None, None], mu_flip[now_idx], mu[now_idx])
     _, z_past, z_now, state = model(mu_seq, state)
     t_now = _frames(tgt, now_idx, max_range_m, flip, device)
     t_past = _frames(tgt, past_idx, max_range_m, flip, device)
     total, past, now = memory_loss(vae.decode, z_past, z_now, t_past, t_now, past_valid.to(device),
-                                   now_valid_mask=now_valid.to(device))
+                                   now_valid_mask=now_valid.to(device), **(loss_kw or {}))
     return total, past, now, state
 
 
 def _episode_pass(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tensor, tgt: torch.Tensor,
                   ch: dict[str, torch.Tensor], rows: torch.Tensor, flip: torch.Tensor | None, max_range_m: float,
-                  device: torch.device, opt: torch.optim.Optimizer | None = None) -> np.ndarray:
+                  device: torch.device, opt: torch.optim.Optimizer | None = None,
+                  loss_kw: Mapping[str, Any] | None = None) -> np.ndarray:
     """Run episodes ``rows`` of ``ch`` through their chunks in order, the LSTM state carried (detached between
     chunks: truncated BPTT); with ``opt``, one update per chunk. Returns the sums ``[past SSE, past steps,
     now SSE, now steps]`` (frames summed over pixels, normalised units).
@@ -472,7 +476,7 @@ def _episode_pass(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tens
             break
         pv = ch["pv"][rows, c] & nv
         total, past, now, state = _memory_batch(model, vae, mu, mu_flip, tgt, ch["now"][rows, c], ch["past"][rows, c],
-                                                pv, nv, flip, max_range_m, device, state)
+                                                pv, nv, flip, max_range_m, device, state, loss_kw)
         if opt is not None:
             opt.zero_grad(set_to_none=True)
             total.backward()
@@ -530,6 +534,7 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
         win = {"now": torch.from_numpy(windows.now_idx), "past": torch.from_numpy(windows.past_idx),
                "pv": torch.from_numpy(windows.past_valid), "nv": torch.from_numpy(windows.now_valid)}
         train_w = _idx(windows.episode, train_ep)
+    loss_kw = {"thin_weight": cfg.thin_weight, "thin_width_px": cfg.thin_width_px, "thin_step": cfg.thin_step}
     path = out_dir / "memory.pt"
     meta = {"latent_dim": vae.latent_dim, "hidden_dim": cfg.hidden_dim, "horizon_steps": cfg.horizon_steps,
             "sequence_length": cfg.sequence_length, "carry_state": cfg.carry_state, "height_px": h, "width_px": w,
@@ -547,7 +552,7 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
             for i in range(0, len(perm), cfg.batch_size):
                 b = perm[i:i + cfg.batch_size]
                 flip = torch.rand(len(b), generator=gen) < 0.5  # a whole episode mirrored
-                sums += _episode_pass(model, vae, mu, mu_flip, tgt, ch, b, flip, max_range_m, device, opt)
+                sums += _episode_pass(model, vae, mu, mu_flip, tgt, ch, b, flip, max_range_m, device, opt, loss_kw)
             return _episode_losses(sums)
         perm = train_w[torch.randperm(len(train_w), generator=gen)]  # independent windows (the release's way)
         wsums = np.zeros(3)
@@ -555,7 +560,8 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
             b = perm[i:i + cfg.batch_size]
             flip = torch.rand(len(b), generator=gen) < 0.5
             total, past, now, _ = _memory_batch(model, vae, mu, mu_flip, tgt, win["now"][b], win["past"][b],
-                                                win["pv"][b], win["nv"][b], flip, max_range_m, device)
+                                                win["pv"][b], win["nv"][b], flip, max_range_m, device,
+                                                loss_kw=loss_kw)
             opt.zero_grad(set_to_none=True)
             total.backward()
             opt.step()
@@ -566,7 +572,8 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
         # Held out as the policy runs it: whole episodes from their first step, the state carried throughout.
         with torch.inference_mode():
             vsums = sum((_episode_pass(model, vae, mu, mu_flip, tgt, ch, val_rows[i:i + cfg.batch_size], None,
-                                       max_range_m, device) for i in range(0, len(val_rows), cfg.batch_size)),
+                                       max_range_m, device, loss_kw=loss_kw)
+                         for i in range(0, len(val_rows), cfg.batch_size)),
                         np.zeros(4))
         return _episode_losses(vsums)
 

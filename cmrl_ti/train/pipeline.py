@@ -47,13 +47,31 @@ TRAINED_VARIANTS = ("vanilla", "carl", "merl", "cmrl")
 STAGE_FILE = "stage.json"
 
 
+ADDED_SETTINGS = (("represent", "memory", "thin_weight"), ("represent", "memory", "thin_width_px"),
+                  ("represent", "memory", "thin_step"))
+"""Settings added after run folders existed: they enter the hashes only when set away from their default, so
+that a new option leaves every existing run folder and shared artifact resumable by the same command."""
+
+
 def _hash(*parts: Any) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
+def _hashed_settings(cfg: Config) -> dict[str, Any]:
+    """``to_dict(cfg)`` without the :data:`ADDED_SETTINGS` that keep their default value."""
+    d, defaults = to_dict(cfg), to_dict(Config())
+    for path in ADDED_SETTINGS:
+        section, default = d, defaults
+        for key in path[:-1]:
+            section, default = section[key], default[key]
+        if section[path[-1]] == default[path[-1]]:
+            del section[path[-1]]
+    return d
+
+
 def stage_keys(cfg: Config) -> dict[str, str]:
     """Folder names of the shared artifacts: stage name + a hash of what the stage depends on."""
-    d = to_dict(cfg)
+    d = _hashed_settings(cfg)
     world = {k: d[k] for k in ("scene", "arena", "camera", "airframe", "dynamics", "reward", "episode")}
     initial = _hash("initial", world, d["train"]["ppo"], d["train"]["initial"], d["num_envs"], d["seed"],
                     d["represent"]["vae"]["latent_dim"], d["represent"]["memory"]["hidden_dim"])
@@ -147,7 +165,7 @@ class Pipeline:
         """Refuse to resume a run folder made with another variant or configuration."""
         # Deployment settings do not change what training produces, and the final stage's iteration budget
         # may grow (the run then continues from its checkpoint).
-        d = {k: v for k, v in to_dict(self.cfg).items() if k != "deploy"}
+        d = {k: v for k, v in _hashed_settings(self.cfg).items() if k != "deploy"}
         d["train"] = {**d["train"], "final": {k: v for k, v in d["train"]["final"].items() if k != "max_iterations"}}
         cfg_hash = _hash(d)
         if self.run_file.is_file():
