@@ -174,6 +174,28 @@ class TestMemory:
         assert past.item() == pytest.approx(2.0)  # only step 1: 1 + 1, averaged over one valid step
         assert now.item() == pytest.approx(0.5)   # (1 + 0) / 2 steps
 
+    def test_thin_structures_weigh_more(self):
+        """The thin-structure mask marks a 2-pixel pole, not a wide block, the floor gradient or the border;
+        with ``thin_weight`` only the pole's squared error is multiplied."""
+        from cmrl_ti.represent.memory import thin_obstacle_mask
+
+        img = torch.linspace(0.5, 1.0, 16)[:, None].repeat(1, 16)    # floor-like smooth gradient, near at the top
+        img[2:14, 3:5] = 0.3                                          # a 2-pixel pole
+        img[2:14, 8:15] = 0.3                                         # a 7-pixel-wide obstacle
+        mask = thin_obstacle_mask(img, 5, 0.05)
+        assert mask[2:14, 3:5].all() and mask.sum() == mask[2:14, 3:5].sum()
+        assert not thin_obstacle_mask(img, 5, 0.9).any()              # the pole's step is below 0.9
+        with pytest.raises(ValueError, match="odd"):
+            thin_obstacle_mask(img, 4, 0.05)
+        decoder = (lambda z: z.reshape(-1, 1, 16, 16))
+        z = torch.zeros(1, 1, 256)                                    # decodes to an all-zero image
+        target = img.reshape(1, 1, 16, 16)
+        valid = torch.ones(1, 1, dtype=torch.bool)
+        _, _, plain = memory_loss(decoder, z, z, target, target, valid)
+        _, _, heavy = memory_loss(decoder, z, z, target, target, valid, thin_weight=4.0)
+        assert plain.item() == pytest.approx(img.pow(2).sum().item())
+        assert heavy.item() - plain.item() == pytest.approx(4.0 * img[mask].pow(2).sum().item())
+
     def test_unfrozen_decoder_refused(self):
         vae = VAE(32, 32, latent_dim=4)
         z = torch.zeros(1, 1, 4)

@@ -363,3 +363,24 @@ def test_final_stage_pool_gets_pole_rows_and_stages_1_2_do_not(rt, tmp_path):
     assert first == Pipeline(plain, "cmrl", tmp_path / "run2", device=rt.torch_device, progress=False).pool().scenes
     assert [s.radius_m for s in final] == [s.radius_m for s in first]  # same densities, rows added
     assert sum(s.num_cylinders for s in final) > sum(s.num_cylinders for s in first)
+
+
+def test_settings_added_later_keep_old_hashes_at_their_default(tmp_path):
+    """A new option at its default leaves stage keys and the run-folder hash as they were; set, it changes
+    only the stages it feeds (here the LSTMs), and an existing run folder refuses the other configuration."""
+    from cmrl_ti.config.io import to_dict
+    from cmrl_ti.train.pipeline import ADDED_SETTINGS, Pipeline, _hashed_settings, stage_keys
+
+    plain = load_config(None, ["scene.pool_size=6"])
+    explicit = load_config(None, ["scene.pool_size=6", "represent.memory.thin_weight=0.0"])
+    weighted = load_config(None, ["scene.pool_size=6", "represent.memory.thin_weight=10"])
+    assert "thin_weight" in to_dict(plain)["represent"]["memory"]
+    assert all(path[-1] not in _hashed_settings(plain)["represent"]["memory"] for path in ADDED_SETTINGS)
+    assert "thin_weight" in _hashed_settings(weighted)["represent"]["memory"]
+    assert stage_keys(plain) == stage_keys(explicit)
+    a, b = stage_keys(plain), stage_keys(weighted)
+    assert {k for k in a if a[k] != b[k]} == {"lstm-ca", "lstm-raw"}
+    Pipeline(plain, "cmrl", tmp_path / "run", progress=False)._check_run_folder()
+    Pipeline(explicit, "cmrl", tmp_path / "run", progress=False)._check_run_folder()  # same run: resumes
+    with pytest.raises(ValueError, match="another configuration"):
+        Pipeline(weighted, "cmrl", tmp_path / "run", progress=False)._check_run_folder()

@@ -86,8 +86,8 @@ def _check_frozen(decoder: Callable[[torch.Tensor], torch.Tensor]) -> None:
 def thin_obstacle_mask(target: torch.Tensor, width_px: int, min_step: float) -> torch.Tensor:
     """Pixels of near structures narrower than ``width_px``: a black top-hat of normalised depth.
 
-    A grey closing (a ``width_px`` square max filter, then a min filter of the same size, with the border
-    replicated) fills every valley of depth narrower than the window, that is, every nearer structure that is
+    A grey closing (a ``width_px`` square max filter, then a min filter of the same size, on the image with its
+    border replicated) fills every valley of depth narrower than the window, that is, every nearer structure that is
     thinner than ``width_px`` pixels in some direction; a pixel is marked where the closing lifts it by more
     than ``min_step``. Wide obstacles, walls and the floor's smooth gradient are left unmarked.
 
@@ -103,9 +103,9 @@ def thin_obstacle_mask(target: torch.Tensor, width_px: int, min_step: float) -> 
         raise ValueError(f"width_px must be a positive odd number, got {width_px}")
     h, w = target.shape[-2:]
     x = target.reshape(-1, 1, h, w)
-    r = width_px // 2
-    dilated = F.max_pool2d(F.pad(x, (r, r, r, r), mode="replicate"), width_px, stride=1)
-    closed = -F.max_pool2d(F.pad(-dilated, (r, r, r, r), mode="replicate"), width_px, stride=1)
+    r2 = 2 * (width_px // 2)  # the closing reads this far: pad once, so the border is not a valley
+    dilated = F.max_pool2d(F.pad(x, (r2, r2, r2, r2), mode="replicate"), width_px, stride=1)
+    closed = -F.max_pool2d(-dilated, width_px, stride=1)
     return ((closed - x) > min_step).reshape(target.shape)
 
 
