@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from cmrl_ti.deploy.launch import NODE_WAIT_S
+
 from .common import CommandError, build_config, config_options, new_dataset_dir, output_dir, point3
 
 
@@ -46,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     hil.add_argument("--mavlink", default=None, metavar="ENDPOINT",
                      help="play a MAVLink autopilot at this endpoint (e.g. udpin:127.0.0.1:14540): offboard "
                           "setpoints in, LOCAL_POSITION_NED / ATTITUDE out, instead of zenoh setpoints and odometry")
+    hil.add_argument("--wait", type=float, default=NODE_WAIT_S, metavar="S",
+                     help=f"seconds to wait for the policy and shaper nodes to come up (default {NODE_WAIT_S:.0f})")
     hil.set_defaults(func=run_hil)
     mav = dsub.add_parser("mavlink", parents=parents, help="shaper setpoints -> MAVLink autopilot, its odometry back",
                           description="Stream the shaper's setpoints to a PX4 / ArduPilot flight controller as "
@@ -153,6 +157,8 @@ def run_hil(args: argparse.Namespace) -> int:
 
     if args.flights < 1:
         raise CommandError("--flights must be >= 1")
+    if args.wait <= 0:
+        raise CommandError("--wait must be positive")
     cfg = build_config(args)
     scenes = [Scene.load(s) for s in args.scene]
     check_network(args)
@@ -171,8 +177,11 @@ def run_hil(args: argparse.Namespace) -> int:
         autopilot = MavlinkAutopilot(args.mavlink, max_age_s=cfg.deploy.command_timeout_s)
     try:
         reports = node(cfg, scenes, _flights(scenes, cfg, args.flights, args.seed), vehicle=args.vehicle,
-                       out_dir=args.out, log=_log, autopilot=autopilot,
+                       out_dir=args.out, log=_log, autopilot=autopilot, wait_timeout_s=args.wait,
                        wait_for=("policy", "shaper", "mavlink") if autopilot else ("policy", "shaper"), **_net(args))
+    except TimeoutError as exc:
+        raise CommandError(f"hil: {exc}; start them with --connect to this node's --listen endpoint (or use "
+                           f"`cmrl deploy run`, which starts all of them), or wait longer with --wait") from None
     finally:
         if autopilot is not None:
             autopilot.close()

@@ -85,6 +85,7 @@ CASES = {
     "dashboard --port 70000": ["dashboard", "--port", "70000"],
     "dashboard --port -5": ["dashboard", "--port=-5"],
     "dashboard --host nosuch.invalid": ["dashboard", "--host", "nosuch.invalid", "--port", "8765"],
+    "deploy hil --wait 0": ["deploy", "hil", "--scene", "scene.json", "--wait", "0"],
     "shaper --connect bogus": ["deploy", "shaper", "--connect", "bogus"],
     "shaper --listen port abc": ["deploy", "shaper", "--listen", "tcp/127.0.0.1:abc"],
     "shaper --connect port abc": ["deploy", "shaper", "--connect", "tcp/127.0.0.1:abc"],
@@ -112,6 +113,16 @@ def test_bad_input_is_one_line_and_leaves_nothing(work, capsys, argv):
     assert len(lines) == 1 and lines[0].startswith("cmrl: error: "), err
     assert "Traceback" not in err
     assert _tree(work) == before  # no partial output, no folder left behind
+
+
+def test_hil_without_the_other_nodes_times_out_cleanly(work, capsys):
+    """The vehicle node waits ``--wait`` seconds for the policy and shaper, then says how to start them."""
+    status = main(["deploy", "hil", "--scene", "scene.json", "--wait", "1", "--out", "new"])
+    err = capsys.readouterr().err
+    assert status == 2 and "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("cmrl: error: hil: nodes ['policy', 'shaper'] did not come up in 1 s") and "--wait" in last
+    assert not (work / "new").exists()
 
 
 def test_scene_errors_name_the_field(work, capsys):

@@ -26,6 +26,12 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+NODE_WAIT_S = 180.0
+"""How long a node waits for the ones it needs to come up. A node's start-up (torch, taichi, onnxruntime
+imports) takes seconds on an idle laptop but over a minute on two cores busy with training; waiting longer
+costs nothing when all is well."""
+
+
 def _wait_port(port: int, timeout_s: float) -> bool:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout_s:
@@ -84,11 +90,11 @@ def launch(policy: str, scene: str | Sequence[str], out_dir: str | Path, *, flig
     logs = {name: open(out / f"{name}.log", "w") for name in specs}
     try:
         procs["hil"] = subprocess.Popen(specs["hil"], stdout=logs["hil"], stderr=subprocess.STDOUT)
-        if not _wait_port(port, 60.0):
+        if not _wait_port(port, NODE_WAIT_S):
             raise RuntimeError(f"the vehicle node did not open {ep['hil']}; see {out / 'hil.log'}")
         for name in order[1:]:
             procs[name] = subprocess.Popen(specs[name], stdout=logs[name], stderr=subprocess.STDOUT)
-            if name != "policy" and not _wait_port(ports[name], 60.0):
+            if name != "policy" and not _wait_port(ports[name], NODE_WAIT_S):
                 raise RuntimeError(f"the {name} node did not open {ep[name]}; see {out / (name + '.log')}")
         t0 = time.monotonic()
         while procs["hil"].poll() is None:

@@ -25,6 +25,7 @@ import numpy as np
 from ..config import Config
 from ..task import rollout
 from . import messages
+from .launch import NODE_WAIT_S
 from .transport import Node, run_loop
 
 
@@ -341,7 +342,7 @@ class HilLink:
 
 def run_hil(cfg: Config, scenes, flights: list[tuple], *, vehicle: str = "uav0",
             out_dir: str | Path | None = None, wait_for: Sequence[str] = ("policy", "shaper"),
-            wait_timeout_s: float = 60.0, stop: threading.Event | None = None,
+            wait_timeout_s: float = NODE_WAIT_S, stop: threading.Event | None = None,
             log: Callable[[str], None] = print, autopilot=None, **net: Any) -> list[dict[str, Any]]:
     """Fly ``flights`` with the simulator as the vehicle; returns one report a flight.
 
