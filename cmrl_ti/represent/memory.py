@@ -87,9 +87,9 @@ def thin_obstacle_mask(target: torch.Tensor, width_px: int, min_step: float) -> 
     """Pixels of near structures narrower than ``width_px``: a black top-hat of normalised depth.
 
     A grey closing (a ``width_px`` square max filter, then a min filter of the same size, on the image with its
-    border replicated) fills every valley of depth narrower than the window, that is, every nearer structure that is
-    thinner than ``width_px`` pixels in some direction; a pixel is marked where the closing lifts it by more
-    than ``min_step``. Wide obstacles, walls and the floor's smooth gradient are left unmarked.
+    border replicated) fills every valley of depth narrower than the window, that is, every nearer structure
+    that is thinner than ``width_px`` pixels in some direction; a pixel is marked where the closing lifts it by
+    more than ``min_step``. Wide obstacles, walls and the floor's smooth gradient are left unmarked.
 
     Args:
         target: Normalised depth (near = small). Shape: (..., H, W).

@@ -451,7 +451,8 @@ def _memory_batch(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tens
                   loss_kw: Mapping[str, Any] | None = None):
     """Loss of one batch of sequences (index arrays Shape: (B, L)) from ``state``: ``(total, past, now, state)``.
 
-    ``loss_kw``: keyword options of :func:`memory_loss` (the thin-structure weighting)."""
+    ``loss_kw``: keyword options of :func:`memory_loss` (the thin-structure weighting).
+    """
     mu_seq = mu[now_idx] if flip is None else torch.where(flip.to(device)[:, None, None], mu_flip[now_idx], mu[now_idx])
     _, z_past, z_now, state = model(mu_seq, state)
     t_now = _frames(tgt, now_idx, max_range_m, flip, device)
