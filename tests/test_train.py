@@ -218,7 +218,7 @@ def test_actor_copy_matches_rsl_rl_deterministic_output(rt, tmp_path):
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("memory", [True, False])
+@pytest.mark.parametrize("memory", ["hidden", "latent_past", None])
 def test_onnx_equals_torch_on_recorded_inputs(rt, tmp_path, memory):
     from cmrl_ti.agent.actor import Actor
     from cmrl_ti.represent.encoder import FrozenEncoder
@@ -226,8 +226,11 @@ def test_onnx_equals_torch_on_recorded_inputs(rt, tmp_path, memory):
 
     cfg = tiny_cfg()
     enc = FrozenEncoder.random(32, 32, 10.0, seed=2, latent_dim=8, hidden_dim=16)
-    if not memory:
+    if memory is None:
         enc = FrozenEncoder(enc.vae, None, variant="carl", max_range_m=10.0)
+    else:
+        enc = enc.with_memory_features(memory)
+        assert enc.feature_dim == (16 if memory == "hidden" else 2 * 8)
     torch.manual_seed(0)
     actor = Actor(14 + enc.feature_dim, (16, 16))
     actor.obs_mean.normal_()

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..represent.encoder import FrozenEncoder
+from ..represent.encoder import FrozenEncoder, memory_readout
 from ..represent.vae import normalize_depth
 from ..task.vec_env import assemble_observation
 from .actor import Actor
@@ -29,7 +29,7 @@ class ControllerGraph(nn.Module):
     def __init__(self, encoder: FrozenEncoder, actor: Actor) -> None:
         super().__init__()
         self.vae, self.memory, self.actor = encoder.vae, encoder.memory, actor
-        self.max_range_m = encoder.max_range_m
+        self.max_range_m, self.memory_features = encoder.max_range_m, encoder.memory_features
 
     def forward(self, depth_m: torch.Tensor, state: torch.Tensor, *hc: torch.Tensor):
         """``(depth_m, state[, h, c]) -> (action[, h_out, c_out])``."""
@@ -37,8 +37,9 @@ class ControllerGraph(nn.Module):
         feats = self.vae.encode_mu(x)
         out: tuple[torch.Tensor, ...] = ()
         if self.memory is not None:
-            feats, (h, c) = self.memory.step(feats, (hc[0], hc[1]))
-            out = (h, c)
+            h, (h_out, c_out) = self.memory.step(feats, (hc[0], hc[1]))
+            feats = memory_readout(self.memory, self.memory_features, feats, h)
+            out = (h_out, c_out)
         action = self.actor(assemble_observation(state, feats)).clamp(-1.0, 1.0)
         return (action, *out)
 

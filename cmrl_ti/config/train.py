@@ -15,6 +15,11 @@ from .base import check
 from .sim import PoleRowConfig
 
 
+MEMORY_FEATURES = ("hidden", "latent_past")
+"""What a memory encoder hands the actor (``train.memory_features``): ``hidden``, the LSTM state h_t (paper);
+``latent_past``, ``[mu_t, z~_{t-T}]``, the current VAE mean and the LSTM head's prediction of the past latent."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class PPOConfig:
     """PPO and the actor / critic networks."""
@@ -174,6 +179,11 @@ class TrainConfig:
     lifts mixed and extra-large for every variant; rows in every scene (E11) teach hovering."""
     eval_seed: int = 10_000
     """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
+    memory_features: str = "hidden"
+    """What the memory variants' actor sees of the LSTM: ``hidden``, its hidden state h_t (the paper's
+    ``[state, h]``), or ``latent_past``, the current VAE mean next to the LSTM's own prediction of the latent
+    T steps ago, ``[state, mu_t, z~_{t-T}]`` (a departure, ``docs/experiments.md`` E20). VanillaRL and CaRL
+    ignore it."""
     eval_protocol: str = "validation"
     """Protocol of the periodic evaluations (early stop, checkpoint selection): ``validation`` (nominal
     diameters at radii 2.0-3.5 m) or ``training`` (the paper's: nominal at the training radius only)."""
@@ -181,6 +191,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         check(self.eval_protocol in ("validation", "training"), "eval_protocol",
                f"must be validation or training, got {self.eval_protocol!r}")
+        check(self.memory_features in MEMORY_FEATURES, "memory_features",
+               f"must be one of {', '.join(MEMORY_FEATURES)}, got {self.memory_features!r}")
         check(self.collect_episodes >= 2, "collect_episodes", "must be >= 2 (one is held out)")
         check(self.collect_envs >= 1, "collect_envs", "must be >= 1")
         if self.final_radius_range_m is not None:

@@ -31,6 +31,7 @@ from typing import Any
 import torch
 
 from ..config import CameraConfig
+from ..config.train import MEMORY_FEATURES
 from ..fileio import atomic_save, atomic_write_text, sha256_file
 from .checkpoint import content_hash
 from .memory import Memory, State, load_memory
@@ -49,6 +50,16 @@ VARIANTS: dict[str, tuple[str | None, bool]] = {
 """variant -> (VAE reconstruction target, uses the LSTM)."""
 
 
+def memory_readout(memory: Memory, mode: str, mu: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """The actor's features from one LSTM step: ``mu`` (N, n_z) VAE means, ``h`` (N, hidden) the new hidden
+    state. Shape: (N, hidden) for ``hidden``, (N, 2 n_z) for ``latent_past``. Used by the encoder and the ONNX
+    graph alike."""
+    if mode == "hidden":
+        return h
+    z_past = memory.head(h)[..., :memory.latent_dim]
+    return torch.cat([mu, z_past], dim=-1)
+
+
 def _state_dicts(vae: VAE, memory: Memory | None) -> dict[str, Any]:
     return {"vae": vae.state_dict(), "memory": None if memory is None else memory.state_dict()}
 
@@ -62,11 +73,13 @@ class FrozenEncoder:
         variant: One of :data:`VARIANTS`.
         max_range_m: Camera range the VAE was trained with (depth is divided by it).
         horizon_steps: T the memory was trained with (recorded only; ``None`` without a trained memory).
+        memory_features: One of :data:`MEMORY_FEATURES` (only ``hidden`` without a memory).
         device: Torch device for the modules and the state.
     """
 
     def __init__(self, vae: VAE, memory: Memory | None, *, variant: str, max_range_m: float,
-                 horizon_steps: int | None = None, device: torch.device | str = "cpu") -> None:
+                 horizon_steps: int | None = None, memory_features: str = "hidden",
+                 device: torch.device | str = "cpu") -> None:
         if variant not in VARIANTS:
             raise ValueError(f"unknown encoder variant {variant!r}; known: {', '.join(VARIANTS)}")
         target, uses_memory = VARIANTS[variant]
@@ -76,6 +89,9 @@ class FrozenEncoder:
             raise ValueError(f"memory input {memory.latent_dim} != VAE latent size {vae.latent_dim}")
         if max_range_m <= 0:
             raise ValueError(f"max_range_m must be positive, got {max_range_m}")
+        if memory_features not in MEMORY_FEATURES or (memory is None and memory_features != "hidden"):
+            raise ValueError(f"memory_features must be one of {', '.join(MEMORY_FEATURES)} (hidden without an "
+                             f"LSTM), got {memory_features!r} for variant {variant!r}")
         self.device = torch.device(device)
         # channels_last: oneDNN's fast path for these small convolutions on CPU (same numbers either way).
         self.vae = vae.to(self.device, memory_format=torch.channels_last).eval().requires_grad_(False)
@@ -84,8 +100,12 @@ class FrozenEncoder:
         self.max_range_m = float(max_range_m)
         self.horizon_steps = horizon_steps
         self.height_px, self.width_px = vae.height_px, vae.width_px
-        self.feature_dim = memory.hidden_dim if memory is not None else vae.latent_dim
-        """F: hidden_dim with the LSTM, latent_dim without."""
+        self.memory_features = memory_features
+        if memory is None:
+            self.feature_dim = vae.latent_dim
+        else:
+            self.feature_dim = memory.hidden_dim if memory_features == "hidden" else 2 * vae.latent_dim
+        """F: latent_dim without the LSTM; with it hidden_dim (``hidden``) or 2 latent_dim (``latent_past``)."""
         self._state: State | None = None
 
     # ------------------------------------------------------------------------------------------------------------------
@@ -149,7 +169,8 @@ class FrozenEncoder:
                                      f"{n}: call select(env_ids) when the batch shrinks, or reset_all()")
                 keep = (~reset.to(self.device)).to(mu.dtype).view(1, n, 1)
                 state = (self._state[0] * keep, self._state[1] * keep)
-                feats, self._state = self.memory.step(mu, state)
+                h, self._state = self.memory.step(mu, state)
+                feats = memory_readout(self.memory, self.memory_features, mu, h)
         return feats.clone()  # outside inference mode: a normal tensor that autograd code may use
 
     def reconstruct(self, depth_m: torch.Tensor, env_ids: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -187,8 +208,14 @@ class FrozenEncoder:
 
     def fresh(self) -> FrozenEncoder:
         """A second encoder on the same (frozen) weights with its own, empty per-environment state."""
+        return self.with_memory_features(self.memory_features)
+
+    def with_memory_features(self, mode: str, device: torch.device | str | None = None) -> FrozenEncoder:
+        """An encoder on the same weights (on ``device``, default this one's) handing the actor ``mode``
+        (:data:`MEMORY_FEATURES`), with its own empty state. Memoryless encoders accept only ``hidden``."""
         return FrozenEncoder(self.vae, self.memory, variant=self.variant, max_range_m=self.max_range_m,
-                             horizon_steps=self.horizon_steps, device=self.device)
+                             horizon_steps=self.horizon_steps, memory_features=mode,
+                             device=self.device if device is None else device)
 
     def reset_all(self) -> None:
         """Forget all state; the next call sizes it to its batch."""
@@ -201,7 +228,9 @@ class FrozenEncoder:
                 "height_px": self.height_px, "width_px": self.width_px, "max_range_m": self.max_range_m,
                 "latent_dim": self.vae.latent_dim, "vae_channels": list(self.vae.channels),
                 "hidden_dim": None if self.memory is None else self.memory.hidden_dim,
-                "horizon_steps": self.horizon_steps, "feature_dim": self.feature_dim}
+                "horizon_steps": self.horizon_steps, "feature_dim": self.feature_dim,
+                # recorded only away from the paper's choice, so that older encoders keep their content hash
+                **({} if self.memory_features == "hidden" else {"memory_features": self.memory_features})}
 
     def save(self, folder: str | Path) -> Path:
         """Write ``encoder.pt`` and ``encoder.json`` into ``folder`` (created); returns the folder."""
@@ -256,4 +285,5 @@ class FrozenEncoder:
             memory = Memory(cfg["latent_dim"], cfg["hidden_dim"])
             memory.load_state_dict(weights["memory"])
         return cls(vae, memory, variant=cfg["variant"], max_range_m=cfg["max_range_m"],
-                   horizon_steps=cfg["horizon_steps"], device=device)
+                   horizon_steps=cfg["horizon_steps"], memory_features=cfg.get("memory_features", "hidden"),
+                   device=device)

@@ -138,7 +138,7 @@ def export_policy(out_dir: str | Path, encoder: FrozenEncoder, actor: Actor, cfg
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     encoder = FrozenEncoder(encoder.vae.cpu(), None if encoder.memory is None else encoder.memory.cpu(),
                             variant=encoder.variant, max_range_m=encoder.max_range_m,
-                            horizon_steps=encoder.horizon_steps)
+                            horizon_steps=encoder.horizon_steps, memory_features=encoder.memory_features)
     actor = actor.cpu().eval()
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}-", dir=out_dir.parent))
     try:

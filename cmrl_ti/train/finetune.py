@@ -63,7 +63,7 @@ def finetune(data_dir: str | Path, policy_dir: str | Path, out_dir: str | Path, 
                               init_state_dict=enc.memory.state_dict())
         new = FrozenEncoder.from_checkpoints(work / "vae" / "vae.pt",
                                              work / "lstm" / "memory.pt" if enc.memory is not None else None,
-                                             variant=enc.variant)
+                                             variant=enc.variant).with_memory_features(enc.memory_features)
         summary = {"finetuned_from": str(policy_dir), "data": str(data_dir), "frames": ds.frames,
                    "lr_scale": lr_scale, "vae": vm, "memory": mm}
         report = export_policy(out_dir, new, actor, cfg, variant=manifest.get("variant", enc.variant),

@@ -48,7 +48,7 @@ STAGE_FILE = "stage.json"
 
 
 ADDED_SETTINGS = (("represent", "memory", "thin_weight"), ("represent", "memory", "thin_width_px"),
-                  ("represent", "memory", "thin_step"))
+                  ("represent", "memory", "thin_step"), ("train", "memory_features"))
 """Settings added after run folders existed: they enter the hashes only when set away from their default, so
 that a new option leaves every existing run folder and shared artifact resumable by the same command."""
 
@@ -249,7 +249,7 @@ class Pipeline:
         """Stages 1-3 with ``encoder_from``: nothing to train; the represent stage copies the encoder in."""
         if stage == "represent":
             enc = FrozenEncoder.load(self.encoder_from, camera=self.cfg.camera, variant=self.variant)
-            enc.save(self.out_dir / "encoder")
+            self._with_features(enc).save(self.out_dir / "encoder")
         return {"skipped": True, "wall_s": 0.0, "encoder_from": str(self.encoder_from)}
 
     def _ppo(self, stage_cfg, encoder: FrozenEncoder, folder: Path, label: str, pool,
@@ -384,7 +384,11 @@ class Pipeline:
         """The variant's frozen encoder, from the shared VAE (and LSTM) checkpoints."""
         vae = self.shared(f"vae-{self.target}") / "vae.pt"
         mem = self.shared(f"lstm-{self.target}") / "memory.pt" if self.uses_memory else None
-        return FrozenEncoder.from_checkpoints(vae, mem, variant=self.variant, device=self.device)
+        return self._with_features(FrozenEncoder.from_checkpoints(vae, mem, variant=self.variant, device=self.device))
+
+    def _with_features(self, encoder: FrozenEncoder) -> FrozenEncoder:
+        """``encoder`` handing the actor ``train.memory_features`` (memory variants; the others keep theirs)."""
+        return encoder.with_memory_features(self.cfg.train.memory_features) if self.uses_memory else encoder
 
     def _stage_final(self, redo: bool) -> dict[str, Any]:
         folder = self.out_dir / "final"
