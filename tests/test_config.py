@@ -102,3 +102,4 @@ def test_paper_configuration_undoes_every_departure():
     assert paper.train.coverage.noisy_fraction == paper.train.coverage.wall_fraction == 0.0
     assert paper.represent.memory.carry_state is False
     assert default.train.final_rows.fraction > 0 and paper.train.final_rows.fraction == 0
+    assert (default.train.memory_features, paper.train.memory_features) == ("latent_past", "hidden")

@@ -387,3 +387,11 @@ def test_settings_added_later_keep_old_hashes_at_their_default(tmp_path):
     Pipeline(explicit, "cmrl", tmp_path / "run", progress=False)._check_run_folder()  # same run: resumes
     with pytest.raises(ValueError, match="another configuration"):
         Pipeline(weighted, "cmrl", tmp_path / "run", progress=False)._check_run_folder()
+    # A changed default: the earlier behaviour keeps the old hash, the new default gets a new run folder.
+    legacy = load_config(None, ["scene.pool_size=6", "train.memory_features=hidden"])
+    assert "memory_features" not in _hashed_settings(legacy)["train"]
+    assert _hashed_settings(plain)["train"]["memory_features"] == "latent_past"
+    assert stage_keys(legacy) == stage_keys(plain)  # an actor-side choice: every shared stage is reused
+    Pipeline(legacy, "cmrl", tmp_path / "old", progress=False)._check_run_folder()
+    with pytest.raises(ValueError, match="another configuration"):
+        Pipeline(plain, "cmrl", tmp_path / "old", progress=False)._check_run_folder()

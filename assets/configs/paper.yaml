@@ -8,6 +8,7 @@ train:
   final_radius_range_m: null    # the final stage flies the same pool as stage 1 (defaults: 1.6-4.0 m)
   final_rows:                   # no rows of poles in the final pool (defaults: 30 % of the cylinders in half the scenes)
     fraction: 0.0
+  memory_features: hidden       # the memory variants' actor sees h_t (defaults: [mu_t, z~_{t-T}], E20)
   final:
     select: last                # export the last actor (defaults: the best validation checkpoint)
   coverage:                     # stage 2 records the initial policy alone (defaults: noise, yaw, wall flights)

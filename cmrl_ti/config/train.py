@@ -179,11 +179,12 @@ class TrainConfig:
     lifts mixed and extra-large for every variant; rows in every scene (E11) teach hovering."""
     eval_seed: int = 10_000
     """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
-    memory_features: str = "hidden"
-    """What the memory variants' actor sees of the LSTM: ``hidden``, its hidden state h_t (the paper's
-    ``[state, h]``), or ``latent_past``, the current VAE mean next to the LSTM's own prediction of the latent
-    T steps ago, ``[state, mu_t, z~_{t-T}]`` (a departure, ``docs/experiments.md`` E20). VanillaRL and CaRL
-    ignore it."""
+    memory_features: str = "latent_past"
+    """What the memory variants' actor sees of the LSTM: ``latent_past``, the current VAE mean next to the
+    LSTM head's prediction of the latent T steps ago, ``[state, mu_t, z~_{t-T}]`` (both read from the same LSTM
+    step), or ``hidden``, the raw hidden state h_t (the paper's ``[state, h]``, ``paper.yaml``). Departure from
+    the paper, measured in ``docs/experiments.md`` (E20): with the 256 raw units the final stage learns two to
+    three times slower and CMRL flies extra-large 0.01-0.04 worse. VanillaRL and CaRL ignore it."""
     eval_protocol: str = "validation"
     """Protocol of the periodic evaluations (early stop, checkpoint selection): ``validation`` (nominal
     diameters at radii 2.0-3.5 m) or ``training`` (the paper's: nominal at the training radius only)."""

@@ -47,10 +47,12 @@ TRAINED_VARIANTS = ("vanilla", "carl", "merl", "cmrl")
 STAGE_FILE = "stage.json"
 
 
-ADDED_SETTINGS = (("represent", "memory", "thin_weight"), ("represent", "memory", "thin_width_px"),
-                  ("represent", "memory", "thin_step"), ("train", "memory_features"))
-"""Settings added after run folders existed: they enter the hashes only when set away from their default, so
-that a new option leaves every existing run folder and shared artifact resumable by the same command."""
+ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
+    ("represent", "memory", "thin_weight"): 0.0, ("represent", "memory", "thin_width_px"): 5,
+    ("represent", "memory", "thin_step"): 0.05, ("train", "memory_features"): "hidden"}
+"""Settings added after run folders existed -> the behaviour before they did: they enter the hashes only when
+set away from that value, so that a new option leaves every existing run folder and shared artifact resumable
+by the same command (and a changed default gets new folders, never an old run's)."""
 
 
 def _hash(*parts: Any) -> str:
@@ -58,13 +60,13 @@ def _hash(*parts: Any) -> str:
 
 
 def _hashed_settings(cfg: Config) -> dict[str, Any]:
-    """``to_dict(cfg)`` without the :data:`ADDED_SETTINGS` that keep their default value."""
-    d, defaults = to_dict(cfg), to_dict(Config())
-    for path in ADDED_SETTINGS:
-        section, default = d, defaults
+    """``to_dict(cfg)`` without the :data:`ADDED_SETTINGS` that keep their earlier behaviour."""
+    d = to_dict(cfg)
+    for path, before in ADDED_SETTINGS.items():
+        section = d
         for key in path[:-1]:
-            section, default = section[key], default[key]
-        if section[path[-1]] == default[path[-1]]:
+            section = section[key]
+        if section[path[-1]] == before:
             del section[path[-1]]
     return d
 
