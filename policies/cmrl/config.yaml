@@ -113,6 +113,9 @@ represent:
     horizon_steps: 10
     sequence_length: 32
     carry_state: true
+    thin_weight: 0.0
+    thin_width_px: 5
+    thin_step: 0.05
 train:
   ppo:
     actor_hidden_dims:
@@ -173,6 +176,7 @@ train:
     - 0.2
     min_poles: 3
   eval_seed: 10000
+  memory_features: latent_past
   eval_protocol: validation
 deploy:
   max_speed_mps: 4.0
