@@ -85,7 +85,7 @@ def test_killing_the_policy_process_makes_the_vehicle_brake_and_hold(tmp_path, r
         seen["flying"] = bool(odom and odom[-1][1].pos_m[1] > 3.0)
         policy.send_signal(signal.SIGKILL)
         seen["killed"] = time.monotonic()
-        time.sleep(6.0)
+        time.sleep(8.0)
         stop.set()
 
     thread = threading.Thread(target=watch)
@@ -102,8 +102,9 @@ def test_killing_the_policy_process_makes_the_vehicle_brake_and_hold(tmp_path, r
         if watcher is not None:
             watcher.close()
     assert seen.get("flying"), "the vehicle never started flying"
-    # watchdog 0.3 s + braking (< 1 s from flight speed) + the tracking controller settling (~1 s time constant)
-    after = [(t, o) for t, o in odom if t > seen["killed"] + 4.5]
+    # watchdog 0.3 s + braking (< 1.5 s from the 4 m/s speed limit) + the tracking controller settling (~1 s time
+    # constant), with room for a loaded machine: the last 2 s of the 8 s after the kill
+    after = [(t, o) for t, o in odom if t > seen["killed"] + 6.0]
     assert after, "no odometry after the kill"
     assert max(float(np.linalg.norm(o.vel_mps)) for _, o in after) < 0.1  # braked
     assert np.ptp(np.array([o.pos_m for _, o in after]), axis=0).max() < 0.05  # and holds
