@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from .base import check
 from .sim import PoleRowConfig
 
-
 MEMORY_FEATURES = ("hidden", "latent_past")
 """What a memory encoder hands the actor (``train.memory_features``): ``hidden``, the LSTM state h_t (paper);
 ``latent_past``, ``[mu_t, z~_{t-T}]``, the current VAE mean and the LSTM head's prediction of the past latent."""

@@ -53,7 +53,8 @@ VARIANTS: dict[str, tuple[str | None, bool]] = {
 def memory_readout(memory: Memory, mode: str, mu: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     """The actor's features from one LSTM step: ``mu`` (N, n_z) VAE means, ``h`` (N, hidden) the new hidden
     state. Shape: (N, hidden) for ``hidden``, (N, 2 n_z) for ``latent_past``. Used by the encoder and the ONNX
-    graph alike."""
+    graph alike.
+    """
     if mode == "hidden":
         return h
     z_past = memory.head(h)[..., :memory.latent_dim]
@@ -210,12 +211,12 @@ class FrozenEncoder:
         """A second encoder on the same (frozen) weights with its own, empty per-environment state."""
         return self.with_memory_features(self.memory_features)
 
-    def with_memory_features(self, mode: str, device: torch.device | str | None = None) -> FrozenEncoder:
-        """An encoder on the same weights (on ``device``, default this one's) handing the actor ``mode``
-        (:data:`MEMORY_FEATURES`), with its own empty state. Memoryless encoders accept only ``hidden``."""
+    def with_memory_features(self, mode: str) -> FrozenEncoder:
+        """An encoder on the same weights and device handing the actor ``mode`` (:data:`MEMORY_FEATURES`), with
+        its own empty state. Memoryless encoders accept only ``hidden``.
+        """
         return FrozenEncoder(self.vae, self.memory, variant=self.variant, max_range_m=self.max_range_m,
-                             horizon_steps=self.horizon_steps, memory_features=mode,
-                             device=self.device if device is None else device)
+                             horizon_steps=self.horizon_steps, memory_features=mode, device=self.device)
 
     def reset_all(self) -> None:
         """Forget all state; the next call sizes it to its batch."""
