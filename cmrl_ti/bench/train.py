@@ -15,7 +15,8 @@ from ..runtime import Runtime
 
 def bench_train(cfg: Config, rt: Runtime, iterations: int = 10, variant: str = "cmrl") -> dict[str, Any]:
     """rsl-rl's own steps/s over ``iterations`` PPO iterations (after 2 warm-up ones) with the ``cmrl`` (VAE
-    mean + LSTM) or ``carl`` (VAE mean) encoder; random frozen weights cost the same as trained ones.
+    mean + LSTM, read out as ``train.memory_features``) or ``carl`` (VAE mean) encoder; random frozen weights
+    cost the same as trained ones.
     """
     from ..represent.encoder import FrozenEncoder
     from ..sim.scene import generate_pool
@@ -24,6 +25,7 @@ def bench_train(cfg: Config, rt: Runtime, iterations: int = 10, variant: str = "
 
     cam = cfg.camera
     enc = FrozenEncoder.random(cam.height_px, cam.width_px, cam.max_range_m, seed=0, device=rt.torch_device)
+    enc = enc.with_memory_features(cfg.train.memory_features)
     if variant == "carl":
         enc = FrozenEncoder(enc.vae, None, variant="carl", max_range_m=cam.max_range_m, device=rt.torch_device)
     pool = pack_scenes(generate_pool(cfg, cfg.scene.pool_size, cfg.seed), rt.torch_device)
@@ -32,7 +34,7 @@ def bench_train(cfg: Config, rt: Runtime, iterations: int = 10, variant: str = "
         trainer = PPOTrainer(cfg, stage, pool, enc, tmp, device=rt.torch_device, eval_plan=None)
         trainer.run()
     fps = np.array(trainer.fps[2:])
-    return {"variant": variant, "num_envs": trainer.env.num_envs, "steps_per_iteration":
+    return {"variant": variant, "features": enc.feature_dim, "num_envs": trainer.env.num_envs, "steps_per_iteration":
             trainer.steps_per_iteration, "iterations": int(fps.size), "threads": rt.cpu_threads,
             "env_steps_per_s_mean": float(fps.mean()), "env_steps_per_s_min": float(fps.min()),
             "s_per_iteration": float(trainer.steps_per_iteration / fps.mean()), "platform": platform.processor()}
