@@ -57,7 +57,8 @@ def memory_readout(memory: Memory, mode: str, mu: torch.Tensor, h: torch.Tensor)
     """
     if mode == "hidden":
         return h
-    z_past = memory.head(h)[..., :memory.latent_dim]
+    n_z = memory.latent_dim  # the head's first n_z outputs are z~_{t-T} (Memory.forward): compute only those
+    z_past = torch.nn.functional.linear(h, memory.head.weight[:n_z], memory.head.bias[:n_z])
     return torch.cat([mu, z_past], dim=-1)
 
 
