@@ -506,23 +506,28 @@ def test_actor_hash_covers_its_weights(tmp_path):
             Actor.load(tmp_path / "actor.pt", tmp_path / "actor.json")
 
 
-def test_latent_past_features_are_the_vae_mean_and_the_lstm_past_prediction(tmp_path):
-    """``memory_features="latent_past"``: the actor sees [mu_t, z~_{t-T}] from the same LSTM state as the
-    paper's h_t; it survives save/load, and an encoder at the paper's ``hidden`` keeps its old config (hash)."""
+@pytest.mark.parametrize("mode, rows", [("latent_past", slice(0, 8)), ("latent_now", slice(8, 16)),
+                                        ("latent_both", slice(0, 16))])
+def test_latent_features_are_the_vae_mean_and_the_lstm_head_rows(tmp_path, mode, rows):
+    """``memory_features="latent_*"``: the actor sees [mu_t, rows of head(h_t)] (z~_{t-T}, z~_t or both) from the
+    same LSTM state as the paper's h_t; it survives save/load, and an encoder at the paper's ``hidden`` keeps its
+    old config (hash)."""
     cam = dataclasses.replace(CPU, width_px=32, height_px=32)
     hidden = FrozenEncoder.random(32, 32, cam.max_range_m, seed=3, latent_dim=8, hidden_dim=16)
-    past = hidden.with_memory_features("latent_past")
-    assert "memory_features" not in hidden.config() and past.feature_dim == 16
+    latent = hidden.with_memory_features(mode)
+    n_feat = 8 + len(range(16)[rows])
+    assert "memory_features" not in hidden.config() and latent.feature_dim == n_feat
     gen = torch.Generator().manual_seed(0)
     no_reset = torch.zeros(2, dtype=torch.bool)
     for _ in range(3):  # both carry their own state through the same frames
         depth = torch.rand(2, 32, 32, generator=gen) * 8.0
-        h, feats = hidden(depth, no_reset), past(depth, no_reset)
+        h, feats = hidden(depth, no_reset), latent(depth, no_reset)
+    assert feats.shape == (2, n_feat)
     mu = hidden.vae.encode_mu(normalize_depth(depth, cam.max_range_m).unsqueeze(1))
     assert torch.allclose(feats[:, :8], mu, atol=1e-6)
-    assert torch.allclose(feats[:, 8:], hidden.memory.head(h)[:, :8], atol=1e-6)
-    assert not torch.allclose(feats[:, 8:], mu, atol=1e-3)  # a prediction of the past, not the current mean
-    back = FrozenEncoder.load(past.save(tmp_path / "enc"), camera=cam)
-    assert back.memory_features == "latent_past" and back.feature_dim == 16
+    assert torch.allclose(feats[:, 8:], hidden.memory.head(h)[:, rows], atol=1e-6)
+    assert not torch.allclose(feats[:, 8:16], mu, atol=1e-3)  # the LSTM's latents, not the current mean
+    back = FrozenEncoder.load(latent.save(tmp_path / "enc"), camera=cam)
+    assert back.memory_features == mode and back.feature_dim == n_feat
     with pytest.raises(ValueError, match="hidden without an LSTM"):
-        FrozenEncoder(hidden.vae, None, variant="carl", max_range_m=10.0, memory_features="latent_past")
+        FrozenEncoder(hidden.vae, None, variant="carl", max_range_m=10.0, memory_features=mode)

@@ -218,7 +218,7 @@ def test_actor_copy_matches_rsl_rl_deterministic_output(rt, tmp_path):
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("memory", ["hidden", "latent_past", None])
+@pytest.mark.parametrize("memory", ["hidden", "latent_past", "latent_both", None])
 def test_onnx_equals_torch_on_recorded_inputs(rt, tmp_path, memory):
     from cmrl_ti.agent.actor import Actor
     from cmrl_ti.represent.encoder import FrozenEncoder
@@ -230,7 +230,7 @@ def test_onnx_equals_torch_on_recorded_inputs(rt, tmp_path, memory):
         enc = FrozenEncoder(enc.vae, None, variant="carl", max_range_m=10.0)
     else:
         enc = enc.with_memory_features(memory)
-        assert enc.feature_dim == (16 if memory == "hidden" else 2 * 8)
+        assert enc.feature_dim == {"hidden": 16, "latent_past": 2 * 8, "latent_both": 3 * 8}[memory]
     torch.manual_seed(0)
     actor = Actor(14 + enc.feature_dim, (16, 16))
     actor.obs_mean.normal_()

@@ -52,14 +52,26 @@ VARIANTS: dict[str, tuple[str | None, bool]] = {
 
 def memory_readout(memory: Memory, mode: str, mu: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     """The actor's features from one LSTM step: ``mu`` (N, n_z) VAE means, ``h`` (N, hidden) the new hidden
-    state. Shape: (N, hidden) for ``hidden``, (N, 2 n_z) for ``latent_past``. Used by the encoder and the ONNX
-    graph alike.
+    state. Shape: (N, hidden) for ``hidden``, (N, 2 n_z) for ``latent_past`` / ``latent_now``, (N, 3 n_z) for
+    ``latent_both``. Used by the encoder and the ONNX graph alike.
     """
     if mode == "hidden":
         return h
-    n_z = memory.latent_dim  # the head's first n_z outputs are z~_{t-T} (Memory.forward): compute only those
-    z_past = torch.nn.functional.linear(h, memory.head.weight[:n_z], memory.head.bias[:n_z])
-    return torch.cat([mu, z_past], dim=-1)
+    rows = _HEAD_ROWS[mode](memory.latent_dim)  # the head's outputs are [z~_{t-T}, z~_t] (Memory.forward)
+    z = torch.nn.functional.linear(h, memory.head.weight[rows], memory.head.bias[rows])
+    return torch.cat([mu, z], dim=-1)
+
+
+_HEAD_ROWS = {"latent_past": lambda n_z: slice(0, n_z), "latent_now": lambda n_z: slice(n_z, 2 * n_z),
+              "latent_both": lambda n_z: slice(0, 2 * n_z)}
+"""Rows of the LSTM head each ``latent_*`` readout computes (only those: half the head's work for one latent)."""
+
+
+def readout_dim(memory: Memory, mode: str) -> int:
+    """Feature size F of :func:`memory_readout` for ``mode``."""
+    if mode == "hidden":
+        return memory.hidden_dim
+    return memory.latent_dim + len(range(2 * memory.latent_dim)[_HEAD_ROWS[mode](memory.latent_dim)])
 
 
 def _state_dicts(vae: VAE, memory: Memory | None) -> dict[str, Any]:
@@ -106,8 +118,8 @@ class FrozenEncoder:
         if memory is None:
             self.feature_dim = vae.latent_dim
         else:
-            self.feature_dim = memory.hidden_dim if memory_features == "hidden" else 2 * vae.latent_dim
-        """F: latent_dim without the LSTM; with it hidden_dim (``hidden``) or 2 latent_dim (``latent_past``)."""
+            self.feature_dim = readout_dim(memory, memory_features)
+        """F: latent_dim without the LSTM; with it :func:`readout_dim` (hidden_dim for ``hidden``)."""
         self._state: State | None = None
 
     # ------------------------------------------------------------------------------------------------------------------
