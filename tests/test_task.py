@@ -190,3 +190,41 @@ def test_frozen_encoder_plugs_into_the_feature_slot(rt):
     assert dones.tolist() == [1, 1, 1]
     # After the auto-reset the memory restarted: features equal the very first ones (same start, same view).
     assert torch.allclose(obs["policy"][:, 14:], first, atol=1e-6)
+
+
+def test_memory_swap_replaces_only_memory_columns_with_another_rows():
+    """MemorySwap: about p of the rows get another row's LSTM columns; the current-frame columns stay."""
+    from cmrl_ti.task.vec_env import MemorySwap
+
+    class Rows:  # features[i] = [i, i, 1000 + i, 1000 + i]: columns 2-3 play the memory
+        feature_dim, memory_columns = 4, slice(2, 4)
+
+        def __call__(self, depth_m, reset):
+            i = torch.arange(depth_m.shape[0], dtype=torch.float32)[:, None]
+            return torch.cat([i, i, 1000 + i, 1000 + i], dim=1)
+
+    n, depth, reset = 4000, torch.zeros(4000, 2, 2), torch.zeros(4000, dtype=torch.bool)
+    torch.manual_seed(0)
+    feats = MemorySwap(Rows(), 0.3)(depth, reset)
+    own = torch.arange(n, dtype=torch.float32)
+    assert torch.equal(feats[:, 0], own) and torch.equal(feats[:, 1], own)
+    swapped = feats[:, 2] != 1000 + own
+    assert abs(swapped.float().mean().item() - 0.3) < 4 * (0.3 * 0.7 / n) ** 0.5
+    assert torch.equal(feats[:, 2], feats[:, 3])  # a donor's whole memory, not a mix of rows
+    donors = feats[swapped, 2] - 1000
+    assert bool(((donors >= 0) & (donors < n) & (donors == donors.round())).all())
+    torch.manual_seed(1)
+    assert torch.equal(MemorySwap(Rows(), 0.0)(depth, reset), Rows()(depth, reset))
+    Rows.memory_columns = None  # a memoryless encoder: nothing to swap
+    assert torch.equal(MemorySwap(Rows(), 0.5)(depth, reset), Rows()(depth, reset))
+    with pytest.raises(ValueError, match=r"\[0, 1\)"):
+        MemorySwap(Rows(), 1.0)
+
+
+def test_encoder_memory_columns_follow_the_readout():
+    from cmrl_ti.represent.encoder import FrozenEncoder
+
+    enc = FrozenEncoder.random(32, 32, 10.0, seed=0, latent_dim=8, hidden_dim=16)
+    assert enc.memory_columns == slice(0, 16)
+    assert enc.with_memory_features("latent_both").memory_columns == slice(8, 24)
+    assert FrozenEncoder(enc.vae, None, variant="carl", max_range_m=10.0).memory_columns is None

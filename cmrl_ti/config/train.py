@@ -186,6 +186,10 @@ class TrainConfig:
     step), or ``hidden``, the raw hidden state h_t (the paper's ``[state, h]``, ``paper.yaml``). Departure from
     the paper, measured in ``docs/experiments.md`` (E20): with the 256 raw units the final stage learns two to
     three times slower and CMRL flies extra-large 0.01-0.04 worse. VanillaRL and CaRL ignore it."""
+    memory_swap: float = 0.0
+    """Final stage only: probability that, in one step, an environment's LSTM features are another training
+    environment's (:class:`~cmrl_ti.task.vec_env.MemorySwap`; ``mu_t`` stays its own). Departure from the paper
+    when set (none there; off by default), measured in ``docs/experiments.md`` (E22)."""
     eval_protocol: str = "validation"
     """Protocol of the periodic evaluations (early stop, checkpoint selection): ``validation`` (nominal
     diameters at radii 2.0-3.5 m) or ``training`` (the paper's: nominal at the training radius only)."""
@@ -195,6 +199,7 @@ class TrainConfig:
                f"must be validation or training, got {self.eval_protocol!r}")
         check(self.memory_features in MEMORY_FEATURES, "memory_features",
                f"must be one of {', '.join(MEMORY_FEATURES)}, got {self.memory_features!r}")
+        check(0.0 <= self.memory_swap < 1.0, "memory_swap", f"must be in [0, 1), got {self.memory_swap}")
         check(self.collect_episodes >= 2, "collect_episodes", "must be >= 2 (one is held out)")
         check(self.collect_envs >= 1, "collect_envs", "must be >= 1")
         if self.final_radius_range_m is not None:

@@ -120,6 +120,10 @@ class FrozenEncoder:
         else:
             self.feature_dim = readout_dim(memory, memory_features)
         """F: latent_dim without the LSTM; with it :func:`readout_dim` (hidden_dim for ``hidden``)."""
+        self.memory_columns: slice | None = None if memory is None else (
+            slice(0, self.feature_dim) if memory_features == "hidden" else slice(vae.latent_dim, self.feature_dim))
+        """Columns of the features that come from the LSTM (all of ``hidden``, the head's latents of the
+        ``latent_*`` readouts after ``mu_t``); ``None`` without a memory."""
         self._state: State | None = None
 
     # ------------------------------------------------------------------------------------------------------------------

@@ -62,6 +62,40 @@ class FlatDepthFeatures:
         return depth_m.reshape(depth_m.shape[0], -1) / self.max_range_m
 
 
+class MemorySwap:
+    """Training-time corruption of a memory encoder's LSTM features: in every call, each environment's
+    ``memory_columns`` are, with probability ``p``, those of another environment of the batch, drawn at random
+    (the current-frame columns, e.g. ``mu_t``, stay its own). The actor then meets plausible memories that
+    disagree with the current frame, as it does where the LSTM misreads a scene. Draws come from the global torch
+    generator, which the PPO checkpoint saves, so a resumed run draws on. Evaluation never uses it.
+
+    Args:
+        features: The encoder; needs ``memory_columns`` (``None``: nothing is swapped).
+        p: Swap probability per environment and step, in [0, 1).
+    """
+
+    def __init__(self, features, p: float) -> None:
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"memory swap probability must be in [0, 1), got {p}")
+        self.features, self.p = features, float(p)
+        self.feature_dim = features.feature_dim
+        self.columns = getattr(features, "memory_columns", None)
+
+    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
+        """The encoder's (N, F) features with swapped memory columns in about ``p * N`` rows."""
+        feats = self.features(depth_m, reset)
+        n = feats.shape[0]
+        if self.columns is None or self.p == 0.0 or n < 2:
+            return feats
+        rows = (torch.rand(n, device=feats.device) < self.p).nonzero().flatten()
+        if len(rows) == 0:
+            return feats
+        donors = (rows + torch.randint(1, n, (len(rows),), device=feats.device)) % n  # never the row itself
+        feats = feats.clone()
+        feats[rows, self.columns] = feats[donors, self.columns]
+        return feats
+
+
 def assemble_observation(state: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
     """``[s_t, features]`` with non-finite values zeroed: the policy input everywhere (training, evaluation,
     deployment). Shapes: (N, 14), (N, F) -> (N, 14 + F).

@@ -35,7 +35,7 @@ from ..fileio import atomic_save, load_checkpoint
 from ..represent.encoder import FrozenEncoder
 from ..runtime import seed_everything
 from ..sim.scene_batch import SceneBatch
-from ..task.vec_env import CmrlVecEnv
+from ..task.vec_env import CmrlVecEnv, MemorySwap
 from .curves import CURVE, write_curve
 
 CHECKPOINT = "checkpoint.pt"
@@ -99,11 +99,13 @@ class PPOTrainer:
             when first needed); ``None``: no evaluation.
         num_envs: Override of ``cfg.num_envs`` (rank-local count under torchrun).
         curve_path: Where else to keep ``curve.csv`` up to date (the run folder's, ``runs/NAME/curve.csv``).
+        memory_swap: :class:`~cmrl_ti.task.vec_env.MemorySwap` probability of the training environments (0: off).
     """
 
     def __init__(self, cfg: Config, stage: PolicyStageConfig, scenes: SceneBatch, encoder: FrozenEncoder,
                  out_dir: str | Path, *, device: torch.device | str = "cpu", seed: int = 0,
-                 eval_plan=None, num_envs: int | None = None, curve_path: str | Path | None = None) -> None:
+                 eval_plan=None, num_envs: int | None = None, curve_path: str | Path | None = None,
+                 memory_swap: float = 0.0) -> None:
         from . import distributed
 
         self.ranks = distributed.current()
@@ -120,7 +122,8 @@ class PPOTrainer:
         self.encoder = encoder
         if num_envs is None and self.ranks.distributed:
             num_envs = distributed.split_envs(cfg.num_envs, self.ranks)
-        self.env = CmrlVecEnv(cfg, scenes, device=self.device, features=encoder, num_envs=num_envs)
+        features = MemorySwap(encoder, memory_swap) if memory_swap > 0 else encoder
+        self.env = CmrlVecEnv(cfg, scenes, device=self.device, features=features, num_envs=num_envs)
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model summaries
             self.runner = distributed.runner_class()(self.env, cfg.train.ppo.runner_cfg(),
                                                      log_dir=str(self.out_dir / "tb"), device=str(self.device))
