@@ -103,3 +103,4 @@ def test_paper_configuration_undoes_every_departure():
     assert paper.represent.memory.carry_state is False
     assert default.train.final_rows.fraction > 0 and paper.train.final_rows.fraction == 0
     assert (default.train.memory_features, paper.train.memory_features) == ("latent_past", "hidden")
+    assert default.train.memory_swap > 0 and paper.train.memory_swap == 0

@@ -392,9 +392,10 @@ def test_settings_added_later_keep_old_hashes_at_their_default(tmp_path):
     assert "memory_features" not in _hashed_settings(legacy)["train"]
     assert _hashed_settings(plain)["train"]["memory_features"] == "latent_past"
     assert stage_keys(legacy) == stage_keys(plain)  # an actor-side choice: every shared stage is reused
-    swap = load_config(None, ["scene.pool_size=6", "train.memory_swap=0.3"])
-    assert "memory_swap" not in _hashed_settings(plain)["train"] and _hashed_settings(swap)["train"]["memory_swap"] == 0.3
-    assert stage_keys(swap) == stage_keys(plain)
+    unswapped = load_config(None, ["scene.pool_size=6", "train.memory_swap=0.0"])  # the default before E22
+    assert "memory_swap" not in _hashed_settings(unswapped)["train"]
+    assert _hashed_settings(plain)["train"]["memory_swap"] == 0.3
+    assert stage_keys(unswapped) == stage_keys(plain)
     Pipeline(legacy, "cmrl", tmp_path / "old", progress=False)._check_run_folder()
     with pytest.raises(ValueError, match="another configuration"):
         Pipeline(plain, "cmrl", tmp_path / "old", progress=False)._check_run_folder()

@@ -9,6 +9,7 @@ train:
   final_rows:                   # no rows of poles in the final pool (defaults: 30 % of the cylinders in half the scenes)
     fraction: 0.0
   memory_features: hidden       # the memory variants' actor sees h_t (defaults: [mu_t, z~_{t-T}], E20)
+  memory_swap: 0.0              # the final stage sees only its own memories (defaults: 30 % swapped, E22)
   final:
     select: last                # export the last actor (defaults: the best validation checkpoint)
   coverage:                     # stage 2 records the initial policy alone (defaults: noise, yaw, wall flights)

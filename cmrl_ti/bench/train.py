@@ -15,8 +15,8 @@ from ..runtime import Runtime
 
 def bench_train(cfg: Config, rt: Runtime, iterations: int = 10, variant: str = "cmrl") -> dict[str, Any]:
     """rsl-rl's own steps/s over ``iterations`` PPO iterations (after 2 warm-up ones) with the ``cmrl`` (VAE
-    mean + LSTM, read out as ``train.memory_features``) or ``carl`` (VAE mean) encoder; random frozen weights
-    cost the same as trained ones.
+    mean + LSTM, read out as ``train.memory_features``, with ``train.memory_swap``) or ``carl`` (VAE mean) encoder;
+    random frozen weights cost the same as trained ones.
     """
     from ..represent.encoder import FrozenEncoder
     from ..sim.scene import generate_pool
@@ -31,10 +31,12 @@ def bench_train(cfg: Config, rt: Runtime, iterations: int = 10, variant: str = "
     pool = pack_scenes(generate_pool(cfg, cfg.scene.pool_size, cfg.seed), rt.torch_device)
     stage = replace(cfg.train.final, max_iterations=iterations + 2, checkpoint_every=10 ** 6)
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = PPOTrainer(cfg, stage, pool, enc, tmp, device=rt.torch_device, eval_plan=None)
+        trainer = PPOTrainer(cfg, stage, pool, enc, tmp, device=rt.torch_device, eval_plan=None,
+                             memory_swap=cfg.train.memory_swap)
         trainer.run()
     fps = np.array(trainer.fps[2:])
-    return {"variant": variant, "features": enc.feature_dim, "num_envs": trainer.env.num_envs, "steps_per_iteration":
-            trainer.steps_per_iteration, "iterations": int(fps.size), "threads": rt.cpu_threads,
+    swap = cfg.train.memory_swap if enc.memory is not None else 0.0
+    return {"variant": variant, "features": enc.feature_dim, "memory_swap": swap, "num_envs": trainer.env.num_envs,
+            "steps_per_iteration": trainer.steps_per_iteration, "iterations": int(fps.size), "threads": rt.cpu_threads,
             "env_steps_per_s_mean": float(fps.mean()), "env_steps_per_s_min": float(fps.min()),
             "s_per_iteration": float(trainer.steps_per_iteration / fps.mean()), "platform": platform.processor()}

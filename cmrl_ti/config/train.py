@@ -186,10 +186,13 @@ class TrainConfig:
     step), or ``hidden``, the raw hidden state h_t (the paper's ``[state, h]``, ``paper.yaml``). Departure from
     the paper, measured in ``docs/experiments.md`` (E20): with the 256 raw units the final stage learns two to
     three times slower and CMRL flies extra-large 0.01-0.04 worse. VanillaRL and CaRL ignore it."""
-    memory_swap: float = 0.0
+    memory_swap: float = 0.3
     """Final stage only: probability that, in one step, an environment's LSTM features are another training
-    environment's (:class:`~cmrl_ti.task.vec_env.MemorySwap`; ``mu_t`` stays its own). Departure from the paper
-    when set (none there; off by default), measured in ``docs/experiments.md`` (E22)."""
+    environment's (:class:`~cmrl_ti.task.vec_env.MemorySwap`; ``mu_t`` stays its own), so that the actor learns
+    to act on the current frame where its memory disagrees. Departure from the paper (none there; ``paper.yaml``
+    sets 0), measured in ``docs/experiments.md`` (E22): the shipped CMRL without it trusts a memory that at
+    ultra-small knows less than the current frame (0.95 with it, 0.97 with it held constant at evaluation);
+    trained with 0.3 it flies ultra-small 0.97 and extra-large 1.00 (full protocol). Ignored without an LSTM."""
     eval_protocol: str = "validation"
     """Protocol of the periodic evaluations (early stop, checkpoint selection): ``validation`` (nominal
     diameters at radii 2.0-3.5 m) or ``training`` (the paper's: nominal at the training radius only)."""
