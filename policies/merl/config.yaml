@@ -177,6 +177,7 @@ train:
     min_poles: 3
   eval_seed: 10000
   memory_features: latent_past
+  memory_swap: 0.3
   eval_protocol: validation
 deploy:
   max_speed_mps: 4.0
