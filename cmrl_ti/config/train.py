@@ -191,7 +191,7 @@ class TrainConfig:
     environment's (:class:`~cmrl_ti.task.vec_env.MemorySwap`; ``mu_t`` stays its own), so that the actor learns
     to act on the current frame where its memory disagrees. Departure from the paper (none there; ``paper.yaml``
     sets 0), measured in ``docs/experiments.md`` (E22): the shipped CMRL without it trusts a memory that at
-    ultra-small knows less than the current frame (0.95 with it, 0.97 with it held constant at evaluation);
+    ultra-small knows less than the current frame (0.95 as trained, 0.97 with that input held constant);
     trained with 0.3 it flies ultra-small 0.97 and extra-large 1.00 (full protocol). Ignored without an LSTM."""
     eval_protocol: str = "validation"
     """Protocol of the periodic evaluations (early stop, checkpoint selection): ``validation`` (nominal

@@ -57,21 +57,23 @@ def memory_readout(memory: Memory, mode: str, mu: torch.Tensor, h: torch.Tensor)
     """
     if mode == "hidden":
         return h
-    rows = _HEAD_ROWS[mode](memory.latent_dim)  # the head's outputs are [z~_{t-T}, z~_t] (Memory.forward)
+    first, last = _HEAD_BLOCKS[mode]  # the head's outputs are [z~_{t-T}, z~_t] (Memory.forward)
+    rows = slice(first * memory.latent_dim, last * memory.latent_dim)
     z = torch.nn.functional.linear(h, memory.head.weight[rows], memory.head.bias[rows])
     return torch.cat([mu, z], dim=-1)
 
 
-_HEAD_ROWS = {"latent_past": lambda n_z: slice(0, n_z), "latent_now": lambda n_z: slice(n_z, 2 * n_z),
-              "latent_both": lambda n_z: slice(0, 2 * n_z)}
-"""Rows of the LSTM head each ``latent_*`` readout computes (only those: half the head's work for one latent)."""
+_HEAD_BLOCKS = {"latent_past": (0, 1), "latent_now": (1, 2), "latent_both": (0, 2)}
+"""Blocks of n_z rows of the LSTM head (0: z~_{t-T}, 1: z~_t) each ``latent_*`` readout computes, and only those
+(half the head's work for one latent)."""
 
 
 def readout_dim(memory: Memory, mode: str) -> int:
     """Feature size F of :func:`memory_readout` for ``mode``."""
     if mode == "hidden":
         return memory.hidden_dim
-    return memory.latent_dim + len(range(2 * memory.latent_dim)[_HEAD_ROWS[mode](memory.latent_dim)])
+    first, last = _HEAD_BLOCKS[mode]
+    return memory.latent_dim * (1 + last - first)
 
 
 def _state_dicts(vae: VAE, memory: Memory | None) -> dict[str, Any]:
