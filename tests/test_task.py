@@ -78,6 +78,25 @@ def test_speed_term_is_zero_below_the_limit_and_log_distance_is_floored(rt):
     assert terms["distance"].item() == pytest.approx(-0.01 * math.log(rc.min_log_distance_m))
 
 
+def test_approach_envelope_penalises_only_speed_above_the_braking_curve(rt):
+    from cmrl_ti.task import navigation
+
+    w = make_world()
+    w.pos_w[0] = torch.tensor([0.0, 27.0, 3.0])  # 2 m short of the goal (0, 29, 3)
+    w.vel_w[0] = torch.tensor([0.0, 3.5, 0.0])
+    assert "approach" not in navigation.progress_terms(w, RewardConfig())  # Table 1: off
+    rc = RewardConfig(approach_decel_mps2=1.0, approach_speed_mps=1.0, lambda_approach=-0.01)
+    v_cap = 1.0 + math.sqrt(2.0 * 1.0 * 2.0)
+    assert navigation.progress_terms(w, rc)["approach"].item() == pytest.approx(-0.01 * (3.5 - v_cap) * 3.5)
+    w.vel_w[0] = torch.tensor([0.0, v_cap - 0.1, 0.0])  # under the curve: no cost
+    assert navigation.progress_terms(w, rc)["approach"].item() == 0.0
+    w.pos_w[0] = torch.tensor([0.0, 19.0, 3.0])  # 10 m out the curve allows 5.5 m/s
+    w.vel_w[0] = torch.tensor([0.0, 5.0, 0.0])
+    assert navigation.progress_terms(w, rc)["approach"].item() == 0.0
+    with pytest.raises(ValueError, match="approach_decel_mps2"):
+        RewardConfig(approach_decel_mps2=-1.0)
+
+
 @pytest.mark.parametrize("event,value", [(dynamics.EVENT_ARRIVE, 0.0), (dynamics.EVENT_COLLISION, -10.0),
                                          (dynamics.EVENT_EXCEED, -10.0), (dynamics.EVENT_DIVERGED, 0.0)])
 def test_terminal_rewards_follow_the_paper_table(rt, event, value):

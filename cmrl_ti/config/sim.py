@@ -374,10 +374,20 @@ class RewardConfig:
     """Horizontal speed limit of the speed term."""
     min_log_distance_m: float = 0.05
     """log d_hor is evaluated at max(d_hor, this) so the reward stays finite at the goal."""
+    approach_decel_mps2: float = 0.0
+    """Departure from Table 1 when positive (0 = off, the paper): a braking envelope towards the goal. The extra
+    term ``lambda_approach max(0, v_hor - v_cap) v_hor`` with ``v_cap = approach_speed_mps + sqrt(2 a d_hor)``
+    asks for a horizontal speed that could stop near the goal at this deceleration ``a``."""
+    approach_speed_mps: float = 1.0
+    """Speed the braking envelope allows at the goal itself."""
+    lambda_approach: float = -0.01
+    """Weight of the braking-envelope term (used only when ``approach_decel_mps2 > 0``)."""
 
     def __post_init__(self) -> None:
         check(self.v_max_mps > 0, "v_max_mps", "must be positive")
         check(self.min_log_distance_m > 0, "min_log_distance_m", "must be positive")
+        check(self.approach_decel_mps2 >= 0, "approach_decel_mps2", "must be >= 0 (0 = off)")
+        check(self.approach_speed_mps >= 0, "approach_speed_mps", "must be >= 0")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -11,6 +11,10 @@ otherwise the dense progress reward
 ``lambda_d log d_hor + lambda_z |d_z| + lambda_v max(0, v_hor - v_max) v_hor + lambda_dir |d_norm - v_norm|_1
 + lambda_ang |omega_b| + lambda_lat (|v_y^B| + max(0, -v_x^B))``.
 
+``reward.approach_decel_mps2 > 0`` adds a braking envelope, a departure from Table 1 (off by default in the
+paper's configuration): ``lambda_approach max(0, v_hor - v_cap) v_hor`` with ``v_cap = approach_speed_mps +
+sqrt(2 approach_decel_mps2 d_hor)``, so that a policy slows down before the goal instead of passing it.
+
 The vertical term uses ``|d_z|`` so that, with a negative weight, it penalises distance on either side of the
 goal altitude. ``v_norm`` is zero at rest. A diverged state (non-finite or runaway) terminates with reward 0;
 it is counted, never learned from.
@@ -59,12 +63,13 @@ def state_vector(pos_w: torch.Tensor, vel_w: torch.Tensor, euler_rad: torch.Tens
 
 
 def progress_terms(world: World, reward: RewardConfig) -> dict[str, torch.Tensor]:
-    """The six weighted terms of the dense progress reward, each of shape (N,) (already multiplied by lambda)."""
+    """The weighted terms of the dense progress reward, each of shape (N,) (already multiplied by lambda): Table 1's
+    six, then ``approach`` (the braking envelope) only when ``reward.approach_decel_mps2 > 0``."""
     g = goal_geometry(world, reward)
     v = world.vel_w
     v_hor = v[:, :2].norm(dim=-1)
     v_b = world.body_velocity()
-    return {
+    terms = {
         "distance": reward.lambda_d * g["log_d_hor"],
         "vertical": reward.lambda_z * g["d_z"].abs(),
         "speed": reward.lambda_v * (v_hor - reward.v_max_mps).clamp_min(0.0) * v_hor,
@@ -72,6 +77,10 @@ def progress_terms(world: World, reward: RewardConfig) -> dict[str, torch.Tensor
         "angular": reward.lambda_ang * world.omega_b.norm(dim=-1),
         "lateral": reward.lambda_lat * (v_b[:, 1].abs() + (-v_b[:, 0]).clamp_min(0.0)),
     }
+    if reward.approach_decel_mps2 > 0:
+        v_cap_mps = reward.approach_speed_mps + torch.sqrt(2.0 * reward.approach_decel_mps2 * g["d_hor"])
+        terms["approach"] = reward.lambda_approach * (v_hor - v_cap_mps).clamp_min(0.0) * v_hor
+    return terms
 
 
 def compute_reward(world: World, event: torch.Tensor, reward: RewardConfig) -> torch.Tensor:

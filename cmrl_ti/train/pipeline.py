@@ -50,7 +50,8 @@ STAGE_FILE = "stage.json"
 ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("represent", "memory", "thin_weight"): 0.0, ("represent", "memory", "thin_width_px"): 5,
     ("represent", "memory", "thin_step"): 0.05, ("train", "memory_features"): "hidden",
-    ("train", "memory_swap"): 0.0}
+    ("train", "memory_swap"): 0.0, ("reward", "approach_decel_mps2"): 0.0, ("reward", "approach_speed_mps"): 1.0,
+    ("reward", "lambda_approach"): -0.01}
 """Settings added after run folders existed -> the behaviour before they did: they enter the hashes only when
 set away from that value, so that a new option leaves every existing run folder and shared artifact resumable
 by the same command (and a changed default gets new folders, never an old run's)."""
