@@ -63,8 +63,10 @@ def state_vector(pos_w: torch.Tensor, vel_w: torch.Tensor, euler_rad: torch.Tens
 
 
 def progress_terms(world: World, reward: RewardConfig) -> dict[str, torch.Tensor]:
-    """The weighted terms of the dense progress reward, each of shape (N,) (already multiplied by lambda): Table 1's
-    six, then ``approach`` (the braking envelope) only when ``reward.approach_decel_mps2 > 0``."""
+    """The weighted terms of the dense progress reward, each of shape (N,), already multiplied by their lambda.
+
+    Table 1's six, then ``approach`` (the braking envelope) only when ``reward.approach_decel_mps2 > 0``.
+    """
     g = goal_geometry(world, reward)
     v = world.vel_w
     v_hor = v[:, :2].norm(dim=-1)
