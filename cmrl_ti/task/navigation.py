@@ -11,8 +11,8 @@ otherwise the dense progress reward
 ``lambda_d log d_hor + lambda_z |d_z| + lambda_v max(0, v_hor - v_max) v_hor + lambda_dir |d_norm - v_norm|_1
 + lambda_ang |omega_b| + lambda_lat (|v_y^B| + max(0, -v_x^B))``.
 
-``reward.approach_decel_mps2 > 0`` adds a braking envelope, a departure from Table 1 (off by default in the
-paper's configuration): ``lambda_approach max(0, v_hor - v_cap) v_hor`` with ``v_cap = approach_speed_mps +
+``reward.approach_decel_mps2 > 0`` adds a braking envelope, a departure from Table 1 (off by default and in
+``paper.yaml``): ``lambda_approach max(0, v_hor - v_cap) v_hor`` with ``v_cap = approach_speed_mps +
 sqrt(2 approach_decel_mps2 d_hor)``, so that a policy slows down before the goal instead of passing it.
 
 The vertical term uses ``|d_z|`` so that, with a negative weight, it penalises distance on either side of the
