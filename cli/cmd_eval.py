@@ -47,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "default: the configuration's, which each policy must match")
     p.add_argument("--out", help="output folder, e.g. results/NAME")
     p.set_defaults(func=run)
-    esub = p.add_subparsers(dest="eval_command", required=False, metavar="[repr]")
+    esub = p.add_subparsers(dest="eval_command", required=False, metavar="[repr|compare]")
     r = esub.add_parser("repr", parents=[config_options()], help="representation quality of trained VAEs",
                         description="Held-out reconstruction MSE and the thin-obstacle score (fraction of thin-pole "
                                     "pixels, rendered with ground-truth masks in ultra-small and small garages, "
@@ -58,6 +58,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--seed", type=int, default=0, help="seed of the thin-obstacle frames")
     r.add_argument("--out", help="also write the report as JSON here")
     r.set_defaults(func=run_repr)
+    c = esub.add_parser("compare", help="variants over several training runs (seeds) on the same flights",
+                        description="Group the success rates of several trained policies, each from a cmrl eval "
+                                    "results folder, by a label (e.g. the variant), and give per preset each "
+                                    "label's mean, sample std and range over its runs, and a Welch t-test of every "
+                                    "label against the first. Every run of a preset must come from the same "
+                                    "protocol, seed and camera. Prints the table; --out also writes compare.md, "
+                                    "compare.json and compare.png.")
+    c.add_argument("--run", action="append", required=True, metavar="LABEL=RESULTS_DIR[:POLICY]",
+                   help="one run: its label and results folder (POLICY names one of several policies in it); "
+                        "repeat for every run, the first label is the reference")
+    c.add_argument("--envs", default=None, help="comma list of presets (default: every preset the results hold)")
+    c.add_argument("--out", help="output folder for compare.md, compare.json and compare.png")
+    c.set_defaults(func=run_compare)
 
 
 def with_sampling(cfg: Config, sampling: str | None) -> Config:
@@ -184,4 +197,21 @@ def run_repr(args: argparse.Namespace) -> int:
               f"{r['thin_obstacle_score']:.3f} over {r['thin_pixels']} pixels")
     if args.out:
         Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+def run_compare(args: argparse.Namespace) -> int:
+    from cmrl_ti.evaluate.compare import compare, format_compare_table, load_scores, plot_compare
+    from cmrl_ti.fileio import atomic_write_text
+
+    presets = [p.strip() for p in args.envs.split(",") if p.strip()] if args.envs else None
+    comparison = compare(load_scores(args.run), presets)  # every input read and checked before --out is made
+    out = output_dir(args.out) if args.out else None
+    table = format_compare_table(comparison)
+    print(table)
+    if out is not None:
+        atomic_write_text(out / "compare.md", table)
+        atomic_write_text(out / "compare.json", json.dumps(comparison, indent=2) + "\n")
+        plot_compare(comparison, out / "compare.png")
+        print(f"-> {out / 'compare.md'}, {out / 'compare.json'}, {out / 'compare.png'}")
     return 0
