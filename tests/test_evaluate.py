@@ -268,6 +268,33 @@ def test_plan_cache_returns_the_identical_plan(tmp_path):
     assert len(calls) == 2
 
 
+def test_plan_cache_key_follows_the_preset_definition_and_the_endpoint_code(monkeypatch):
+    """A changed diameter range, or a changed draw_endpoints (sim/plans.py), must not reuse an old entry."""
+    import dataclasses
+    from pathlib import Path
+
+    from cmrl_ti.config import sim as sim_config
+    from cmrl_ti.evaluate.plan_cache import plan_key
+    from cmrl_ti.evaluate.protocol import make_protocol
+    from cmrl_ti.sim import plans
+
+    cfg = Config()
+    spec = make_protocol("quick", ("mixed",), seed=5, repetitions=1, flights=2)
+    before = plan_key(spec, cfg)
+    presets = dict(sim_config.SCENE_PRESETS)  # read-only mapping: swap in an edited copy
+    wider = dataclasses.replace(presets["mixed"], diameter_range_m=(0.01, 6.0))
+    monkeypatch.setattr(sim_config, "SCENE_PRESETS", {**presets, "mixed": wider})
+    assert plan_key(spec, cfg) != before
+    same = dataclasses.replace(wider, diameter_range_m=presets["mixed"].diameter_range_m)
+    monkeypatch.setattr(sim_config, "SCENE_PRESETS", {**presets, "mixed": same})
+    assert plan_key(spec, cfg) == before  # the same definition again: the same key
+    source = Path(plans.__file__).read_bytes()
+    real_read = Path.read_bytes
+    monkeypatch.setattr(Path, "read_bytes", lambda self: source + b"# edited" if self == Path(plans.__file__)
+                        else real_read(self))
+    assert plan_key(spec, cfg) != before
+
+
 def test_single_obstacle_plan_puts_one_cylinder_on_the_line():
     from cmrl_ti.config import Config
     from cmrl_ti.evaluate.single_obstacle import build_single_obstacle_plan

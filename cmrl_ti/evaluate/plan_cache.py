@@ -2,8 +2,9 @@
 (13 min of 29 for the full protocol here) and are a pure function of the protocol and the arena, so they are
 computed once per key and reused by every later evaluation.
 
-The key hashes the protocol, the arena, the body radius, the generation limits, the scipy version and the
-source of the modules that generate plans, so a change to any of them starts a new entry. Entries are written
+The key hashes the protocol, the presets' definitions (diameter ranges), the arena, the body radius, the
+generation limits, the scipy version and the source of the modules that generate plans (layouts, endpoints,
+clearance tests, shortest paths), so a change to any of them starts a new entry. Entries are written
 atomically; an unreadable entry is rebuilt.
 """
 
@@ -35,14 +36,17 @@ def plan_key(spec: ProtocolSpec, cfg: Config) -> str:
     """Content key of the plan ``build_plan(spec, cfg)`` would produce."""
     import scipy
 
-    from ..sim import paths, scene
+    from ..config import scene_preset
+    from ..sim import endpoints, paths, plans, scene
     from . import protocol
 
     h = hashlib.sha256()
-    h.update(json.dumps({"format": CACHE_FORMAT, "spec": dataclasses.asdict(spec), "arena": to_dict(cfg.arena),
-                         "body_radius_m": cfg.airframe.body_radius_m, "max_attempts": cfg.scene.max_attempts,
-                         "scipy": scipy.__version__}, sort_keys=True).encode())
-    for module in (scene, paths, protocol):
+    presets = {p: dataclasses.asdict(scene_preset(p)) for p in spec.presets}
+    h.update(json.dumps({"format": CACHE_FORMAT, "spec": dataclasses.asdict(spec), "presets": presets,
+                         "arena": to_dict(cfg.arena), "body_radius_m": cfg.airframe.body_radius_m,
+                         "max_attempts": cfg.scene.max_attempts, "scipy": scipy.__version__},
+                        sort_keys=True).encode())
+    for module in (scene, paths, plans, endpoints, protocol):
         h.update(Path(module.__file__).read_bytes())
     return h.hexdigest()[:32]
 
