@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+from pathlib import Path
 
 import pytest
 from scipy.stats import ttest_ind
@@ -102,10 +103,30 @@ def test_picks_one_policy_of_several_by_short_name(tmp_path):
         compare.load_scores([f"X={folder}:vanilla"])
 
 
+def test_refuses_a_run_given_twice_and_names_the_file_of_a_broken_one(tmp_path):
+    a = one_run(tmp_path, "a", {"ultra-small": 0.9})
+    with pytest.raises(ValueError, match="already given as 'A="):
+        compare.load_scores([f"A={a}", f"B={a}/results.json"])
+    broken = json.loads((a / "results.json").read_text())
+    broken["format"] = "other"
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "results.json").write_text(json.dumps(broken))
+    with pytest.raises(ValueError, match=r"b: results: \$\.format"):
+        compare.load_scores([f"B={tmp_path / 'b'}"])
+
+
 @pytest.mark.parametrize("spec, message", [("CMRL", "expected LABEL=RESULTS_DIR"), ("=x", "expected LABEL")])
 def test_bad_run_specs_are_named(spec, message):
     with pytest.raises(ValueError, match=message):
         compare.parse_run_spec(spec)
+
+
+def test_run_spec_splits_the_policy_off_the_last_colon(tmp_path):
+    assert compare.parse_run_spec("A=missing") == ("A", Path("missing"), None)
+    assert compare.parse_run_spec("A=r/x:runs/p") == ("A", Path("r/x"), "runs/p")
+    odd = tmp_path / "a:b"
+    odd.mkdir()
+    assert compare.parse_run_spec(f" A ={odd}") == ("A", odd / "results.json", None)
 
 
 def test_cli_prints_and_writes_table_json_and_plot(tmp_path, capsys):

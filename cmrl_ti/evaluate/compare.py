@@ -45,12 +45,15 @@ def parse_run_spec(text: str) -> tuple[str, Path, str | None]:
     """``LABEL=RESULTS_DIR[:POLICY]`` -> (label, results.json path, policy or None).
 
     ``POLICY`` picks one of several policies evaluated together; it may be left out when the results hold one,
-    and may be given by its full name or its last path component (``policies/cmrl`` or ``cmrl``).
+    and may be given by its full name or its last path component (``policies/cmrl`` or ``cmrl``). A folder whose
+    name holds a colon is taken whole when it exists.
     """
     label, sep, rest = text.partition("=")
     if not sep or not label.strip() or not rest:
         raise ValueError(f"--run: expected LABEL=RESULTS_DIR[:POLICY], got {text!r}")
-    folder, _, policy = rest.partition(":")
+    folder, policy = rest, ""
+    if ":" in rest and not Path(rest).exists():
+        folder, _, policy = rest.rpartition(":")
     path = Path(folder)
     if path.is_dir():
         path = path / "results.json"
@@ -71,7 +74,10 @@ def _pick_policy(policies: Sequence[str], wanted: str | None, where: str) -> str
 
 def scores_from_results(label: str, summary: dict, policy: str | None, where: str) -> list[RunScore]:
     """Every preset's success rate of one policy in one results document (validated first)."""
-    validate_results(summary)
+    try:
+        validate_results(summary)
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
     name = _pick_policy(summary["policies"], policy, where)
     proto, cam = summary["protocol"], summary["camera"]
     key = (proto["name"], proto["seed"], proto["repetitions"], proto["flights"],
@@ -84,13 +90,19 @@ def scores_from_results(label: str, summary: dict, policy: str | None, where: st
 def load_scores(specs: Sequence[str]) -> list[RunScore]:
     """The scores of every ``LABEL=RESULTS_DIR[:POLICY]`` spec; a missing or invalid file raises naming it."""
     scores: list[RunScore] = []
+    seen: dict[str, str] = {}
     for spec in specs:
         label, path, policy = parse_run_spec(spec)
         try:
             summary = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path}: not JSON ({exc})") from None
-        scores.extend(scores_from_results(label, summary, policy, str(path.parent)))
+        mine = scores_from_results(label, summary, policy, str(path.parent))
+        if mine and mine[0].source in seen:  # one run counted twice would shrink every spread
+            raise ValueError(f"--run {spec!r}: {mine[0].source} is already given as {seen[mine[0].source]!r}")
+        if mine:
+            seen[mine[0].source] = spec
+        scores.extend(mine)
     return scores
 
 
