@@ -15,7 +15,7 @@ imports the simulator. matplotlib and scipy are imported inside the functions th
 from __future__ import annotations
 
 import json
-import math
+import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -107,10 +107,9 @@ def load_scores(specs: Sequence[str]) -> list[RunScore]:
 
 
 def _stats(values: Sequence[float]) -> dict:
-    n = len(values)
-    mean = sum(values) / n
-    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else None
-    return {"runs": n, "mean": mean, "std": std, "min": min(values), "max": max(values), "values": list(values)}
+    std = statistics.stdev(values) if len(values) > 1 else None  # sample std (n - 1)
+    return {"runs": len(values), "mean": statistics.fmean(values), "std": std, "min": min(values),
+            "max": max(values), "values": list(values)}
 
 
 def _welch_p(a: Sequence[float], b: Sequence[float]) -> float | None:
@@ -161,7 +160,7 @@ def compare(scores: Sequence[RunScore], presets: Sequence[str] | None = None) ->
             if label == labels[0]:
                 reference = values
             elif reference is not None:
-                entry["diff_vs_reference"] = entry["mean"] - sum(reference) / len(reference)
+                entry["diff_vs_reference"] = entry["mean"] - statistics.fmean(reference)
                 entry["p_vs_reference"] = _welch_p(values, reference)
             by_label[label] = entry
         results[preset] = by_label
