@@ -59,6 +59,7 @@ def test_overrides_and_profile_precedence(tmp_path):
     (["reward.lambda_d=fast"], "reward.lambda_d"),
     (["num_envs=0"], "num_envs"),
     (["camera.sampling=bilinear"], "camera.sampling"),
+    (["train.memory_swap=0.6", "train.memory_hold=0.5"], "train.memory_hold"),
 ])
 def test_bad_values_fail_naming_the_key(overrides, key):
     with pytest.raises(ConfigError) as exc:

@@ -240,6 +240,35 @@ def test_memory_swap_replaces_only_memory_columns_with_another_rows():
         MemorySwap(Rows(), 1.0)
 
 
+def test_memory_hold_gives_the_batch_mean_memory_and_leaves_the_swaps_drawn_as_before():
+    """MemorySwap's hold: about ``hold`` of the rows get the batch's mean LSTM columns, the swapped rows are the
+    ones a swap-only run draws, and the current-frame columns stay every row's own."""
+    from cmrl_ti.task.vec_env import MemorySwap
+
+    class Rows:  # features[i] = [i, 1000 + i, 2000 + 2 i]: columns 1-2 play the memory
+        feature_dim, memory_columns = 3, slice(1, 3)
+
+        def __call__(self, depth_m, reset):
+            i = torch.arange(depth_m.shape[0], dtype=torch.float32)[:, None]
+            return torch.cat([i, 1000 + i, 2000 + 2 * i], dim=1)
+
+    n, depth, reset = 4000, torch.zeros(4000, 2, 2), torch.zeros(4000, dtype=torch.bool)
+    own = Rows()(depth, reset)
+    torch.manual_seed(3)
+    swap_only = MemorySwap(Rows(), 0.3)(depth, reset)
+    torch.manual_seed(3)
+    feats = MemorySwap(Rows(), 0.3, hold=0.2)(depth, reset)
+    assert torch.equal(feats[:, 0], own[:, 0])
+    held = (feats[:, 1:] == own[:, 1:].mean(dim=0)).all(dim=1)
+    assert abs(held.float().mean().item() - 0.2) < 4 * (0.2 * 0.8 / n) ** 0.5
+    swapped = (swap_only[:, 1] != own[:, 1])
+    assert not bool((held & swapped).any())  # a row is swapped or held, not both
+    assert torch.equal(feats[~held], swap_only[~held])  # the same swaps, from the same donors
+    assert torch.equal(feats[~held & ~swapped], own[~held & ~swapped])
+    with pytest.raises(ValueError, match="sum"):
+        MemorySwap(Rows(), 0.5, hold=0.5)
+
+
 def test_encoder_memory_columns_follow_the_readout():
     from cmrl_ti.represent.encoder import FrozenEncoder
 

@@ -396,6 +396,10 @@ def test_settings_added_later_keep_old_hashes_at_their_default(tmp_path):
     assert "memory_swap" not in _hashed_settings(unswapped)["train"]
     assert _hashed_settings(plain)["train"]["memory_swap"] == 0.3
     assert stage_keys(unswapped) == stage_keys(plain)
+    held = load_config(None, ["scene.pool_size=6", "train.memory_hold=0.15"])  # E27's option, off by default
+    assert "memory_hold" not in _hashed_settings(plain)["train"]
+    assert _hashed_settings(held)["train"]["memory_hold"] == 0.15
+    assert stage_keys(held) == stage_keys(plain)
     Pipeline(legacy, "cmrl", tmp_path / "old", progress=False)._check_run_folder()
     with pytest.raises(ValueError, match="another configuration"):
         Pipeline(plain, "cmrl", tmp_path / "old", progress=False)._check_run_folder()

@@ -32,11 +32,13 @@ def bench_train(cfg: Config, rt: Runtime, iterations: int = 10, variant: str = "
     stage = replace(cfg.train.final, max_iterations=iterations + 2, checkpoint_every=10 ** 6)
     with tempfile.TemporaryDirectory() as tmp:
         trainer = PPOTrainer(cfg, stage, pool, enc, tmp, device=rt.torch_device, eval_plan=None,
-                             memory_swap=cfg.train.memory_swap)
+                             memory_swap=cfg.train.memory_swap, memory_hold=cfg.train.memory_hold)
         trainer.run()
     fps = np.array(trainer.fps[2:])
     swap = cfg.train.memory_swap if enc.memory is not None else 0.0
-    return {"variant": variant, "features": enc.feature_dim, "memory_swap": swap, "num_envs": trainer.env.num_envs,
+    hold = cfg.train.memory_hold if enc.memory is not None else 0.0
+    return {"variant": variant, "features": enc.feature_dim, "memory_swap": swap, "memory_hold": hold,
+            "num_envs": trainer.env.num_envs,
             "steps_per_iteration": trainer.steps_per_iteration, "iterations": int(fps.size), "threads": rt.cpu_threads,
             "env_steps_per_s_mean": float(fps.mean()), "env_steps_per_s_min": float(fps.min()),
             "s_per_iteration": float(trainer.steps_per_iteration / fps.mean()), "platform": platform.processor()}

@@ -193,6 +193,11 @@ class TrainConfig:
     sets 0), measured in ``docs/experiments.md`` (E22): the shipped CMRL without it trusts a memory that at
     ultra-small knows less than the current frame (0.95 as trained, 0.97 with that input held constant);
     trained with 0.3 it flies ultra-small 0.97 and extra-large 1.00 (full protocol). Ignored without an LSTM."""
+    memory_hold: float = 0.0
+    """Final stage only: probability that, in one step, an environment's LSTM features are the batch's mean
+    (:class:`~cmrl_ti.task.vec_env.MemorySwap`), i.e. no memory; ``memory_swap + memory_hold`` < 1. Measured in
+    ``docs/experiments.md`` (E27): the shipped CMRL flies ultra-small 0.97 as trained and 0.99 with its memory
+    held at the mean at evaluation, but extra-large 0.996 -> 0.96 (E26a). Ignored without an LSTM."""
     eval_protocol: str = "validation"
     """Protocol of the periodic evaluations (early stop, checkpoint selection): ``validation`` (nominal
     diameters at radii 2.0-3.5 m) or ``training`` (the paper's: nominal at the training radius only)."""
@@ -203,6 +208,8 @@ class TrainConfig:
         check(self.memory_features in MEMORY_FEATURES, "memory_features",
                f"must be one of {', '.join(MEMORY_FEATURES)}, got {self.memory_features!r}")
         check(0.0 <= self.memory_swap < 1.0, "memory_swap", f"must be in [0, 1), got {self.memory_swap}")
+        check(0.0 <= self.memory_hold and self.memory_swap + self.memory_hold < 1.0, "memory_hold",
+              f"must be >= 0 with memory_swap + memory_hold < 1, got {self.memory_hold}")
         check(self.collect_episodes >= 2, "collect_episodes", "must be >= 2 (one is held out)")
         check(self.collect_envs >= 1, "collect_envs", "must be >= 1")
         if self.final_radius_range_m is not None:

@@ -64,35 +64,44 @@ class FlatDepthFeatures:
 
 class MemorySwap:
     """Training-time corruption of a memory encoder's LSTM features: in every call, each environment's
-    ``memory_columns`` are, with probability ``p``, those of another environment of the batch, drawn at random
-    (the current-frame columns, e.g. ``mu_t``, stay its own). The actor then meets plausible memories that
-    disagree with the current frame, as it does where the LSTM misreads a scene. Draws come from the global torch
-    generator, which the PPO checkpoint saves, so a resumed run draws on. Evaluation never uses it.
+    ``memory_columns`` are, with probability ``p``, those of another environment of the batch, drawn at random,
+    and with probability ``hold``, the batch's mean of those columns (the current-frame columns, e.g. ``mu_t``,
+    stay its own). Swapped rows are plausible memories that disagree with the current frame, as where the LSTM
+    misreads a scene; held rows carry no memory at all, as if the actor had none. Draws come from the global torch
+    generator, which the PPO checkpoint saves, so a resumed run draws on (``hold = 0`` draws exactly as before
+    it existed). Evaluation never uses it.
 
     Args:
-        features: The encoder; needs ``memory_columns`` (``None``: nothing is swapped).
-        p: Swap probability per environment and step, in [0, 1).
+        features: The encoder; needs ``memory_columns`` (``None``: nothing is changed).
+        p: Swap probability per environment and step.
+        hold: Probability per environment and step of the held (mean) memory; ``p + hold`` in [0, 1).
     """
 
-    def __init__(self, features, p: float) -> None:
-        if not 0.0 <= p < 1.0:
-            raise ValueError(f"memory swap probability must be in [0, 1), got {p}")
-        self.features, self.p = features, float(p)
+    def __init__(self, features, p: float, hold: float = 0.0) -> None:
+        if not (0.0 <= p and 0.0 <= hold and p + hold < 1.0):
+            raise ValueError(f"memory swap and hold probabilities must be >= 0 with a sum in [0, 1), got {p}, {hold}")
+        self.features, self.p, self.hold = features, float(p), float(hold)
         self.feature_dim = features.feature_dim
         self.columns = getattr(features, "memory_columns", None)
 
     def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
-        """The encoder's (N, F) features with swapped memory columns in about ``p * N`` rows."""
+        """The encoder's (N, F) features, memory columns swapped in about ``p * N`` rows, held in ``hold * N``."""
         feats = self.features(depth_m, reset)
         n = feats.shape[0]
-        if self.columns is None or self.p == 0.0 or n < 2:
+        if self.columns is None or self.p + self.hold == 0.0 or n < 2:
             return feats
-        rows = (torch.rand(n, device=feats.device) < self.p).nonzero().flatten()
-        if len(rows) == 0:
+        draw = torch.rand(n, device=feats.device)
+        rows = (draw < self.p).nonzero().flatten()
+        held = ((draw >= self.p) & (draw < self.p + self.hold)).nonzero().flatten()
+        if len(rows) == 0 and len(held) == 0:
             return feats
-        donors = (rows + torch.randint(1, n, (len(rows),), device=feats.device)) % n  # never the row itself
+        memory = feats[:, self.columns]
         feats = feats.clone()
-        feats[rows, self.columns] = feats[donors, self.columns]
+        if len(rows):
+            donors = (rows + torch.randint(1, n, (len(rows),), device=feats.device)) % n  # never the row itself
+            feats[rows, self.columns] = memory[donors]
+        if len(held):
+            feats[held, self.columns] = memory.mean(dim=0)
         return feats
 
 

@@ -50,8 +50,8 @@ STAGE_FILE = "stage.json"
 ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("represent", "memory", "thin_weight"): 0.0, ("represent", "memory", "thin_width_px"): 5,
     ("represent", "memory", "thin_step"): 0.05, ("train", "memory_features"): "hidden",
-    ("train", "memory_swap"): 0.0, ("reward", "approach_decel_mps2"): 0.0, ("reward", "approach_speed_mps"): 1.0,
-    ("reward", "lambda_approach"): -0.01}
+    ("train", "memory_swap"): 0.0, ("train", "memory_hold"): 0.0, ("reward", "approach_decel_mps2"): 0.0,
+    ("reward", "approach_speed_mps"): 1.0, ("reward", "lambda_approach"): -0.01}
 """Settings added after run folders existed -> the behaviour before they did: they enter the hashes only when
 set away from that value, so that a new option leaves every existing run folder and shared artifact resumable
 by the same command (and a changed default gets new folders, never an old run's)."""
@@ -257,12 +257,13 @@ class Pipeline:
         return {"skipped": True, "wall_s": 0.0, "encoder_from": str(self.encoder_from)}
 
     def _ppo(self, stage_cfg, encoder: FrozenEncoder, folder: Path, label: str, pool,
-             curve_path: Path | None = None, memory_swap: float = 0.0) -> dict[str, Any]:
+             curve_path: Path | None = None, memory_swap: float = 0.0,
+             memory_hold: float = 0.0) -> dict[str, Any]:
         from .ppo import PPOTrainer
 
         trainer = PPOTrainer(self.cfg, stage_cfg, pool, encoder, folder, device=self.device,
                              seed=self.cfg.seed, eval_plan=self.eval_plan, curve_path=curve_path,
-                             memory_swap=memory_swap)
+                             memory_swap=memory_swap, memory_hold=memory_hold)
         if trainer.iteration:
             self.log(f"{label}: resuming from iteration {trainer.iteration}")
         with progress_bar(self.progress) as bar:
@@ -404,7 +405,7 @@ class Pipeline:
                                      device=self.device)
         summary = self._ppo(self.cfg.train.final, encoder, folder, f"stage 4/5 final policy ({self.variant})",
                             self.final_pool(), curve_path=self.out_dir / "curve.csv",  # kept current meanwhile
-                            memory_swap=self.cfg.train.memory_swap)
+                            memory_swap=self.cfg.train.memory_swap, memory_hold=self.cfg.train.memory_hold)
         actor = summary.pop("actor")
 
         def save() -> dict[str, Any]:

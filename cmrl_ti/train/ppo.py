@@ -100,12 +100,13 @@ class PPOTrainer:
         num_envs: Override of ``cfg.num_envs`` (rank-local count under torchrun).
         curve_path: Where else to keep ``curve.csv`` up to date (the run folder's, ``runs/NAME/curve.csv``).
         memory_swap: :class:`~cmrl_ti.task.vec_env.MemorySwap` probability of the training environments (0: off).
+        memory_hold: :class:`~cmrl_ti.task.vec_env.MemorySwap` probability of a held (mean) memory (0: off).
     """
 
     def __init__(self, cfg: Config, stage: PolicyStageConfig, scenes: SceneBatch, encoder: FrozenEncoder,
                  out_dir: str | Path, *, device: torch.device | str = "cpu", seed: int = 0,
                  eval_plan=None, num_envs: int | None = None, curve_path: str | Path | None = None,
-                 memory_swap: float = 0.0) -> None:
+                 memory_swap: float = 0.0, memory_hold: float = 0.0) -> None:
         from . import distributed
 
         self.ranks = distributed.current()
@@ -122,7 +123,7 @@ class PPOTrainer:
         self.encoder = encoder
         if num_envs is None and self.ranks.distributed:
             num_envs = distributed.split_envs(cfg.num_envs, self.ranks)
-        features = MemorySwap(encoder, memory_swap) if memory_swap > 0 else encoder
+        features = MemorySwap(encoder, memory_swap, memory_hold) if memory_swap + memory_hold > 0 else encoder
         self.env = CmrlVecEnv(cfg, scenes, device=self.device, features=features, num_envs=num_envs)
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model summaries
             self.runner = distributed.runner_class()(self.env, cfg.train.ppo.runner_cfg(),
