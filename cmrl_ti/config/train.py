@@ -195,9 +195,9 @@ class TrainConfig:
     trained with 0.3 it flies ultra-small 0.97 and extra-large 1.00 (full protocol). Ignored without an LSTM."""
     memory_hold: float = 0.0
     """Final stage only: probability that, in one step, an environment's LSTM features are the batch's mean
-    (:class:`~cmrl_ti.task.vec_env.MemorySwap`), i.e. no memory; ``memory_swap + memory_hold`` < 1. Measured in
-    ``docs/experiments.md`` (E27): the shipped CMRL flies ultra-small 0.97 as trained and 0.99 with its memory
-    held at the mean at evaluation, but extra-large 0.996 -> 0.96 (E26a). Ignored without an LSTM."""
+    (:class:`~cmrl_ti.task.vec_env.MemorySwap`), i.e. no memory; ``memory_swap + memory_hold`` < 1. Off by
+    default: with 0.15 or 0.3 beside the swaps, CMRL flies ultra-small 0.94, extra-large and mixed 0.97 against
+    0.97 / 1.00 / 1.00 without (``docs/experiments.md``, E27). Ignored without an LSTM."""
     eval_protocol: str = "validation"
     """Protocol of the periodic evaluations (early stop, checkpoint selection): ``validation`` (nominal
     diameters at radii 2.0-3.5 m) or ``training`` (the paper's: nominal at the training radius only)."""
