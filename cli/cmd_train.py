@@ -1,5 +1,5 @@
-"""``cmrl train --variant V --out runs/NAME``: the five-stage pipeline; ``cmrl train vae|lstm``: one
-representation stage on a recorded dataset.
+"""``cmrl train --variant V --out runs/NAME``: the six-stage pipeline; ``cmrl train vae|lstm``: one
+representation stage on a recorded dataset; ``cmrl train calibrate``: the calibrate stage on an exported policy.
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train", parents=[config_options()], help="train a variant end to end (or one representation stage)",
         description="Run the paper's pipeline for one variant: initial policy (random frozen encoder), "
-                    "collect, represent (VAE, LSTM), final policy, export to policies/<variant>. Completed "
+                    "collect, represent (VAE, LSTM), final policy, calibrate (the memory variants' memory "
+                    "gain), export to policies/<variant>. Completed "
                     "stages are skipped and PPO resumes from its last checkpoint, so an interrupted run "
                     "continues when the same command is run again. Stages 1-3 are shared between variants "
                     "(see --shared).")
@@ -25,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--export", default=None, metavar="DIR", help="policy folder to write (default: policies/VARIANT)")
     p.add_argument("--shared", default=None, metavar="DIR",
                    help="folder of artifacts shared between variants (default: shared/ next to --out)")
-    p.add_argument("--from-stage", choices=("initial", "collect", "represent", "final", "export"), default=None,
+    p.add_argument("--from-stage", choices=("initial", "collect", "represent", "final", "calibrate", "export"),
+                   default=None,
                    help="redo this stage and every later one")
     p.add_argument("--encoder", default=None, metavar="DIR",
                    help="train only the final policy, on this saved encoder (e.g. policies/cmrl/encoder): "
@@ -60,6 +62,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--lr-scale", type=float, default=0.1, help="learning rate factor (default 0.1)")
     f.add_argument("--epochs", type=int, default=None, help="epochs of each (default: the configuration's)")
     f.set_defaults(func=run_finetune)
+    c = tsub.add_parser("calibrate", parents=[config_options()],
+                        help="choose an exported policy's memory gain on nominal validation flights",
+                        description="The calibrate stage on an exported, uncalibrated policy folder (one whose run "
+                                    "folder is gone): fly the validation garages with the LSTM inputs at each gain "
+                                    "of train.calibrate.gains, keep the largest gain within noise of the fewest "
+                                    "failures, fold it into the actor and export a new folder. The settings come "
+                                    "from the policy's config.yaml unless --config is given.")
+    c.add_argument("--policy", required=True, help="policy folder, e.g. policies/cmrl")
+    c.add_argument("--out", required=True, help="new policy folder (may be --policy itself: replaced whole)")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
+    c.set_defaults(func=run_calibrate)
 
 
 def run_pipeline(args: argparse.Namespace) -> int:
@@ -117,6 +130,22 @@ def run_finetune(args: argparse.Namespace) -> int:
                    device=rt.torch_device)
     print(json.dumps({k: out[k] for k in ("finetuned_from", "data", "frames", "lr_scale", "onnx_max_abs_diff")},
                      indent=2))
+    return 0
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    from cmrl_ti import runtime
+    from cmrl_ti.train.calibrate import calibrate_policy
+
+    if args.config is None:
+        args.config = str(Path(args.policy) / "config.yaml")
+        if not Path(args.config).is_file():
+            raise CommandError(f"--policy {args.policy}: not a policy folder with a config.yaml (or pass --config)")
+    cfg = build_config(args)
+    output_dir(args.out)
+    rt = runtime.init(args.device, cpu_threads=args.threads)
+    out = calibrate_policy(args.policy, args.out, cfg, device=rt.torch_device, progress=not args.no_progress)
+    print(json.dumps(out, indent=2, default=float))
     return 0
 
 

@@ -105,3 +105,4 @@ def test_paper_configuration_undoes_every_departure():
     assert default.train.final_rows.fraction > 0 and paper.train.final_rows.fraction == 0
     assert (default.train.memory_features, paper.train.memory_features) == ("latent_past", "hidden")
     assert default.train.memory_swap > 0 and paper.train.memory_swap == 0
+    assert len(default.train.calibrate.gains) > 1 and paper.train.calibrate.gains == (1.0,)

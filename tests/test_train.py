@@ -28,8 +28,11 @@ TINY = [
     "train.initial.max_iterations=2", "train.initial.eval_every=1", "train.initial.checkpoint_every=1",
     "train.final.max_iterations=2", "train.final.eval_every=1", "train.final.checkpoint_every=1",
     "train.collect_episodes=4", "train.collect_envs=4",
+    "train.calibrate.gains=[1.0,0.5]", "train.calibrate.repetitions=1", "train.calibrate.flights=2",
+    "train.calibrate.z=100",
 ]
-"""Few environments, 32 x 32 images, two PPO iterations, one VAE / LSTM epoch."""
+"""Few environments, 32 x 32 images, two PPO iterations, one VAE / LSTM epoch; the calibration flies two gains
+on 8 flights and, at z = 100, keeps gain 1 (the other tests fold chosen gains)."""
 
 
 def tiny_cfg(*extra: str):
@@ -44,7 +47,7 @@ def small_eval_plan(cfg):
 
 @pytest.fixture(scope="module")
 def cmrl_run(rt, tmp_path_factory):
-    """One tiny CMRL pipeline run (all five stages)."""
+    """One tiny CMRL pipeline run (all six stages)."""
     from cmrl_ti.train.pipeline import Pipeline
 
     root = tmp_path_factory.mktemp("train")
@@ -63,7 +66,7 @@ def test_every_stage_produces_loadable_artifacts(cmrl_run):
     from cmrl_ti.train.curves import read_curve
 
     root, _cfg, pipe, run = cmrl_run
-    assert list(run["stages"]) == ["initial", "collect", "represent", "final", "export"]
+    assert list(run["stages"]) == ["initial", "collect", "represent", "final", "calibrate", "export"]
     for name in ("initial", "dataset", "vae-ca", "lstm-ca"):
         assert (pipe.shared(name) / "stage.json").is_file(), name
     ds = load_dataset(pipe.shared("dataset") / "data")
@@ -89,7 +92,7 @@ def test_exported_folder_has_manifest_and_flies(cmrl_run, rt):
     folder = root / "policies" / "cmrl"
     manifest = read_manifest(folder)
     assert manifest["kind"] == "actor" and manifest["variant"] == "cmrl" and manifest["profile"] == "cpu"
-    assert set(manifest["stage_wall_s"]) == {"initial", "collect", "represent", "final"}
+    assert set(manifest["stage_wall_s"]) == {"initial", "collect", "represent", "final", "calibrate"}
     assert manifest["seed"] == 0 and manifest["machine"]["cpu_count"] >= 1 and "git_revision" in manifest
     assert set(manifest["stage_git_revisions"]) >= {"run", "initial", "collect", "represent", "final"}
     assert manifest["onnx_check"]["onnx_max_abs_diff"] <= 1e-4
@@ -115,6 +118,8 @@ def test_second_variant_reuses_shared_stages(cmrl_run, rt):
     assert run["stages"]["initial"]["skipped"] and run["stages"]["collect"]["skipped"]
     assert run["stages"]["represent"]["vae-ca"]["skipped"]
     assert read_manifest(root / "policies" / "carl")["variant"] == "carl"
+    assert run["stages"]["calibrate"]["flights"] == 0  # no memory: nothing to calibrate
+    assert read_manifest(root / "policies" / "carl")["calibration"]["gain"] == 1.0
     again = pipe.run()  # everything done: nothing retrained
     assert again["stages"]["final"]["skipped"]
 
@@ -335,6 +340,81 @@ def test_final_stage_exports_the_best_evaluated_actor(cmrl_run):
     assert final["best_iteration"] == chosen["iteration"] and final["best_success_mean"] == chosen["success_mean"]
     folder = pipe.out_dir / "final" / "best" / f"iteration-{chosen['iteration']:05d}"
     assert (pipe.out_dir / "final" / "actor.pt").read_bytes() == (folder / "actor.pt").read_bytes()
+
+
+def _memory_weights(folder: Path) -> tuple[torch.Tensor, torch.Tensor, slice]:
+    """First-layer weights of a policy folder's (or run folder's final) actor: memory columns, the others."""
+    from cmrl_ti.agent.actor import Actor
+    from cmrl_ti.represent.encoder import FrozenEncoder
+    from cmrl_ti.train.calibrate import memory_inputs
+
+    cfg = tiny_cfg()
+    encoder = FrozenEncoder.load(folder / "encoder", camera=cfg.camera)
+    actor_dir = folder / "final" if (folder / "final").is_dir() else folder
+    w = Actor.load(actor_dir / "actor.pt", actor_dir / "actor.json").mlp[0].weight
+    cols = memory_inputs(encoder)
+    keep = torch.ones(w.shape[1], dtype=torch.bool)
+    keep[cols] = False
+    return w[:, cols], w[:, keep], cols
+
+
+def test_calibrate_stage_flies_each_gain_and_exports_the_chosen_one_folded(cmrl_run):
+    root, cfg, pipe, run = cmrl_run
+    cal = run["stages"]["calibrate"]
+    assert set(cal["failures"]) == {"1", "0.5"} and cal["flights"] == 8 and cal["gain"] == 1.0
+    assert all(0 <= f <= 8 for f in cal["failures"].values())
+    assert read_manifest(root / "policies" / "cmrl")["calibration"]["gain"] == cal["gain"]
+    trained_mem, trained_rest, cols = _memory_weights(pipe.out_dir)
+    exported_mem, exported_rest, _ = _memory_weights(root / "policies" / "cmrl")
+    assert cols.stop - cols.start == 8  # latent_past: the head's 8 latents after mu_t
+    torch.testing.assert_close(exported_mem, cal["gain"] * trained_mem)
+    assert torch.equal(exported_rest, trained_rest)
+
+
+def test_new_calibration_settings_redo_only_calibrate_and_export(cmrl_run, rt, tmp_path):
+    import shutil
+
+    root, _, first, _ = cmrl_run
+    out = tmp_path / "cmrl"
+    shutil.copytree(first.out_dir, out)
+    cfg = tiny_cfg("train.calibrate.gains=[0.25]")  # one gain: taken without flying
+    pipe = _pipeline_beside(cfg, out, tmp_path / "policy", first, rt)
+    run = pipe.run()
+    assert all(run["stages"][s]["skipped"] for s in ("initial", "collect", "final"))
+    assert not run["stages"]["calibrate"].get("skipped") and run["stages"]["calibrate"]["gain"] == 0.25
+    trained_mem, _, _ = _memory_weights(out)
+    exported_mem, _, _ = _memory_weights(tmp_path / "policy")
+    torch.testing.assert_close(exported_mem, 0.25 * trained_mem)
+    assert pipe.run()["stages"]["calibrate"]["skipped"]  # same settings, same actor: kept
+
+
+def _pipeline_beside(cfg, out, export, first, rt):
+    """A pipeline on ``out`` sharing ``first``'s stages 1-3 and its periodic-check flights."""
+    from cmrl_ti.train.pipeline import Pipeline
+
+    pipe = Pipeline(cfg, "cmrl", out, export_dir=export, shared_dir=first.shared_dir, device=rt.torch_device,
+                    progress=False, log=lambda s: None)
+    pipe._eval_plan = first._eval_plan
+    return pipe
+
+
+def test_calibrate_command_recalibrates_an_exported_policy_once(cmrl_run, rt, tmp_path):
+    from cmrl_ti.train.calibrate import calibrate_policy
+
+    root, _, _, _ = cmrl_run
+    src = root / "policies" / "cmrl"  # exported at gain 1 (TINY's z)
+    out = calibrate_policy(src, tmp_path / "cal", tiny_cfg("train.calibrate.gains=[0.5]"), progress=False,
+                           log=lambda s: None)
+    assert out["gain"] == 0.5 and out["onnx_max_abs_diff"] <= 1e-4
+    manifest = read_manifest(tmp_path / "cal")
+    assert manifest["calibration"]["gain"] == 0.5 and "calibrate" in manifest["stage_wall_s"]
+    assert manifest["training"] == read_manifest(src)["training"]
+    before, rest_before, _ = _memory_weights(src)
+    after, rest_after, _ = _memory_weights(tmp_path / "cal")
+    torch.testing.assert_close(after, 0.5 * before)
+    assert torch.equal(rest_after, rest_before)
+    with pytest.raises(ValueError, match="already calibrated"):
+        calibrate_policy(tmp_path / "cal", tmp_path / "again", tiny_cfg(), progress=False)
 
 
 def test_final_stage_pool_uses_its_own_density_range(rt, tmp_path):

@@ -10,6 +10,8 @@ train:
     fraction: 0.0
   memory_features: hidden       # the memory variants' actor sees h_t (defaults: [mu_t, z~_{t-T}], E20)
   memory_swap: 0.0              # the final stage sees only its own memories (defaults: 30 % swapped, E22)
+  calibrate:                    # the actor hears its memory as trained (defaults: a gain chosen, E28)
+    gains: [1.0]
   final:
     select: last                # export the last actor (defaults: the best validation checkpoint)
   coverage:                     # stage 2 records the initial policy alone (defaults: noise, yaw, wall flights)

@@ -151,6 +151,39 @@ class CoverageConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class CalibrateConfig:
+    """The calibrate stage (``train/calibrate.py``): how loudly the memory variants' actor hears its memory.
+
+    The final actor is flown on nominal-size validation garages with its LSTM inputs scaled by each gain
+    around the normaliser's mean; the largest gain whose failures are within ``z`` standard deviations of the
+    fewest is folded into the exported actor. Departure from the paper (none there; ``paper.yaml`` sets
+    ``gains: [1.0]``, which flies nothing), measured in ``docs/experiments.md`` (E27b-c, E28): the shipped
+    CMRL trained with swapped memories still trusts its memory too much among thin poles.
+    """
+
+    gains: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25, 0.0)
+    """Gains tried on the memory inputs (1: as trained, 0: the memory held at its mean); a single gain is
+    taken without flying."""
+    repetitions: int = 4
+    """Layouts per validation radius (the ``validation`` protocol's radii, nominal diameters)."""
+    flights: int = 250
+    """Flights per layout: 4 x 250 x 4 radii = 4,000 flights per gain. The periodic check's 160 flights
+    cannot tell the gains apart (E27c)."""
+    seed: int = 20_000
+    """Added to the run seed for the layouts (never the training pool's, the periodic check's or a test's)."""
+    z: float = 2.0
+    """A gain qualifies when ``f_g - f_min <= z * sqrt(f_g + f_min)`` (failure counts, Poisson noise)."""
+
+    def __post_init__(self) -> None:
+        check(len(self.gains) >= 1 and all(g >= 0 and math.isfinite(g) for g in self.gains)
+              and len(set(self.gains)) == len(self.gains), "gains",
+              f"must be one or more distinct finite gains >= 0, got {self.gains}")
+        check(self.repetitions >= 1, "repetitions", "must be >= 1")
+        check(self.flights >= 1, "flights", "must be >= 1")
+        check(self.z >= 0, "z", "must be >= 0")
+
+
+@dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     """The five-stage pipeline (``cmrl train --variant``)."""
 
@@ -198,6 +231,8 @@ class TrainConfig:
     (:class:`~cmrl_ti.task.vec_env.MemorySwap`), i.e. no memory; ``memory_swap + memory_hold`` < 1. Off by
     default: with 0.15 or 0.3 beside the swaps, CMRL flies ultra-small 0.94, extra-large and mixed 0.97 against
     0.97 / 1.00 / 1.00 without (``docs/experiments.md``, E27). Ignored without an LSTM."""
+    calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
+    """The calibrate stage: the memory gain folded into the exported actor (memory variants only)."""
     eval_protocol: str = "validation"
     """Protocol of the periodic evaluations (early stop, checkpoint selection): ``validation`` (nominal
     diameters at radii 2.0-3.5 m) or ``training`` (the paper's: nominal at the training radius only)."""

@@ -7,7 +7,8 @@ A policy folder (``policies/<variant>/``) holds what evaluation, the dashboard a
 - ``policy.onnx``: depth + state (+ LSTM state) -> action (+ new LSTM state), for onnxruntime at deployment;
 - ``config.yaml``: the full configuration of the run; ``curve.csv``: the training curve;
 - ``manifest.json``: sha256 of every file, variant, profile, git revision (of the run and of each stage), seed,
-  the wall-clock time of every stage, the machine, the final evaluation and the ONNX check
+  the wall-clock time of every stage, the machine, the final evaluation, the memory calibration and the
+  ONNX check
   (``cmrl_ti/agent/manifest.py`` verifies it on load).
 
 The ONNX graph is :class:`cmrl_ti.agent.onnx.ControllerGraph`. The export replays recorded inputs of a real flight
@@ -132,8 +133,12 @@ def export_onnx(path: str | Path, encoder: FrozenEncoder, actor: Actor) -> None:
 
 def export_policy(out_dir: str | Path, encoder: FrozenEncoder, actor: Actor, cfg: Config, *, variant: str,
                   curve: str | Path, stage_wall_s: dict[str, float], summary: dict[str, Any],
-                  git_revisions: dict[str, str | None] | None = None) -> dict[str, Any]:
-    """Write the policy folder ``out_dir`` (replacing it whole, never half-written). Returns the ONNX check."""
+                  git_revisions: dict[str, str | None] | None = None,
+                  calibration: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Write the policy folder ``out_dir`` (replacing it whole, never half-written). Returns the ONNX check.
+
+    ``calibration`` is the calibrate stage's record (``train/calibrate.py``; the gain is already in ``actor``).
+    """
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     encoder = FrozenEncoder(encoder.vae.cpu(), None if encoder.memory is None else encoder.memory.cpu(),
@@ -159,7 +164,8 @@ def export_policy(out_dir: str | Path, encoder: FrozenEncoder, actor: Actor, cfg
                        variant=variant, profile=cfg.camera.profile,
                        git_revision=(git_revisions or {}).get("run") or git_revision(),
                        stage_git_revisions=git_revisions or {}, seed=cfg.seed,
-                       stage_wall_s=stage_wall_s, machine=machine(), training=summary, onnx_check=report)
+                       stage_wall_s=stage_wall_s, machine=machine(), training=summary, onnx_check=report,
+                       **({} if calibration is None else {"calibration": calibration}))
         old = out_dir.with_name(f".{out_dir.name}.old")
         if out_dir.exists():
             shutil.rmtree(old, ignore_errors=True)

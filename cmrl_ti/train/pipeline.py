@@ -1,4 +1,4 @@
-"""The paper's training pipeline (Section 3) as five resumable stages.
+"""The paper's training pipeline (Section 3) as six resumable stages.
 
 1. ``initial``: PPO with a randomly initialised, frozen VAE encoder + LSTM in the nominal scenes, until the
    periodic evaluation reaches ``train.initial.stop_success`` (or its iteration budget);
@@ -6,7 +6,9 @@
    dataset, ``represent/dataset.py``);
 3. ``represent``: the VAE (CA target for CaRL / CMRL, raw for VanillaRL / MeRL), then the LSTM for MeRL / CMRL;
 4. ``final``: PPO from scratch on ``[s_t, features]`` of the frozen encoder;
-5. ``export``: the policy folder (``train/export.py``).
+5. ``calibrate``: the memory variants' memory gain, chosen on nominal-size validation flights
+   (``train/calibrate.py``; a departure from the paper, ``paper.yaml`` turns it off);
+6. ``export``: the policy folder (``train/export.py``), the gain folded into the actor.
 
 Stages 1-3 produce artifacts that several variants share: they live under ``shared_dir`` (default
 ``runs/shared``) in folders named by the stage and a hash of every setting they depend on (``initial-<hash>``,
@@ -42,7 +44,7 @@ from ..progress import progress_bar
 from ..represent.encoder import VARIANTS, FrozenEncoder
 from . import distributed
 
-STAGES = ("initial", "collect", "represent", "final", "export")
+STAGES = ("initial", "collect", "represent", "final", "calibrate", "export")
 TRAINED_VARIANTS = ("vanilla", "carl", "merl", "cmrl")
 STAGE_FILE = "stage.json"
 
@@ -119,7 +121,7 @@ def _finish(folder: Path, info: dict[str, Any]) -> dict[str, Any]:
 
 
 class Pipeline:
-    """One variant's run of the five stages.
+    """One variant's run of the six stages.
 
     Args:
         cfg: Configuration (camera profile, PPO, stage budgets, seed).
@@ -167,10 +169,12 @@ class Pipeline:
 
     def _check_run_folder(self) -> dict[str, Any]:
         """Refuse to resume a run folder made with another variant or configuration."""
-        # Deployment settings do not change what training produces, and the final stage's iteration budget
-        # may grow (the run then continues from its checkpoint).
+        # Deployment settings do not change what training produces, the final stage's iteration budget may
+        # grow (the run then continues from its checkpoint), and the calibrate stage keys itself
+        # (``calibration_key``: it is redone when its settings or the final actor change).
         d = {k: v for k, v in _hashed_settings(self.cfg).items() if k != "deploy"}
-        d["train"] = {**d["train"], "final": {k: v for k, v in d["train"]["final"].items() if k != "max_iterations"}}
+        d["train"] = {**{k: v for k, v in d["train"].items() if k != "calibrate"},
+                      "final": {k: v for k, v in d["train"]["final"].items() if k != "max_iterations"}}
         cfg_hash = _hash(d)
         if self.run_file.is_file():
             run = json.loads(self.run_file.read_text())
@@ -288,7 +292,7 @@ class Pipeline:
                                            latent_dim=mem.vae.latent_dim, hidden_dim=mem.memory.hidden_dim,
                                            device=self.device)
             t0 = time.perf_counter()
-            summary = self._ppo(self.cfg.train.initial, encoder, folder / "ppo", "stage 1/5 initial policy",
+            summary = self._ppo(self.cfg.train.initial, encoder, folder / "ppo", "stage 1/6 initial policy",
                                 self.pool())
             actor = summary.pop("actor")
 
@@ -333,7 +337,7 @@ class Pipeline:
                 "camera": camera_signature(cfg.camera), "config": to_dict(cfg), "policy": "initial",
                 "collect": {"envs": world.num_envs, "seed": cfg.seed, "preset": cfg.scene.preset}})
             with progress_bar(self.progress) as bar:
-                task = bar.add_task("stage 2/5 collect", total=tc.collect_episodes, info="episodes")
+                task = bar.add_task("stage 2/6 collect", total=tc.collect_episodes, info="episodes")
                 manifest = collect(world, self.initial_policy(), ca, episodes=tc.collect_episodes, writer=writer,
                                    progress=lambda k: bar.advance(task, k), coverage=tc.coverage, seed=cfg.seed + 2)
             self.log(f"dataset: {manifest['episodes']} episodes, {manifest['frames']} frames, kinds "
@@ -403,7 +407,7 @@ class Pipeline:
             return {**done, "skipped": True}
         encoder = FrozenEncoder.load(self.out_dir / "encoder", camera=self.cfg.camera, variant=self.variant,
                                      device=self.device)
-        summary = self._ppo(self.cfg.train.final, encoder, folder, f"stage 4/5 final policy ({self.variant})",
+        summary = self._ppo(self.cfg.train.final, encoder, folder, f"stage 4/6 final policy ({self.variant})",
                             self.final_pool(), curve_path=self.out_dir / "curve.csv",  # kept current meanwhile
                             memory_swap=self.cfg.train.memory_swap, memory_hold=self.cfg.train.memory_hold)
         actor = summary.pop("actor")
@@ -416,23 +420,70 @@ class Pipeline:
 
         return _on_main(save)
 
+    def _stage_calibrate(self, redo: bool) -> dict[str, Any]:
+        return _on_main(self._calibrate, redo)
+
+    def _calibrate(self, redo: bool) -> dict[str, Any]:
+        """Fly the final actor at each memory gain (resumable per gain); redone when the actor or the settings
+        change (``calibrate/stage.json`` holds their key).
+        """
+        from .calibrate import calibrate, calibration_key, flights_per_gain
+
+        folder, settings = self.out_dir / "calibrate", self.cfg.train.calibrate
+        encoder = FrozenEncoder.load(self.out_dir / "encoder", camera=self.cfg.camera, variant=self.variant,
+                                     device=self.device)
+        actor = Actor.load(self.out_dir / "final" / "actor.pt", self.out_dir / "final" / "actor.json", self.device)
+        key = calibration_key(actor, settings, self.cfg.seed + settings.seed)
+        if redo and folder.exists():
+            shutil.rmtree(folder)
+        if (done := read_stage(folder)) is not None and done.get("key") == key:
+            return {**done, "skipped": True}
+        progress_file = folder / "gains.json"
+        saved = json.loads(progress_file.read_text()) if progress_file.is_file() else {}
+        flown = {float(g): int(f) for g, f in saved.get("failures", {}).items()} if saved.get("key") == key else {}
+        if flown:
+            self.log(f"calibrate: resuming, gains {', '.join(f'{g:g}' for g in flown)} already flown")
+        folder.mkdir(parents=True, exist_ok=True)
+        per_gain = flights_per_gain(settings)
+        left = [g for g in settings.gains if g not in flown] if encoder.memory is not None else []
+        with progress_bar(self.progress) as bar:
+            task = bar.add_task(f"stage 5/6 calibrate ({self.variant})",
+                                total=per_gain * len(left) if len(settings.gains) > 1 else 0, info="")
+
+            def on_gain(gain: float, failures: int, wall_s: float) -> None:
+                flown[gain] = failures
+                atomic_write_text(progress_file, json.dumps(
+                    {"key": key, "failures": {f"{g:g}": f for g, f in flown.items()}}, indent=2) + "\n")
+                self.log(f"calibrate: memory gain {gain:g}: {failures} of {per_gain} flights failed "
+                         f"({wall_s / 60:.1f} min)")
+
+            result = calibrate(encoder, actor, self.cfg, device=self.device, done=flown, on_gain=on_gain,
+                               progress=lambda _, k: bar.advance(task, k))
+        self.log(f"calibrate: memory gain {result['gain']:g}" + (f" ({result['reason']})" if "reason" in result
+                                                                 else ""))
+        result["failures"] = {f"{g:g}": f for g, f in result["failures"].items()}
+        return _finish(folder, {**result, "key": key})
+
     def _stage_export(self, redo: bool) -> dict[str, Any]:
         return _on_main(self._export)
 
     def _export(self) -> dict[str, Any]:
+        from .calibrate import applied_calibration
         from .export import export_policy
 
         t0 = time.perf_counter()
         run = json.loads(self.run_file.read_text())
         folder = self.out_dir / "final"
         encoder = FrozenEncoder.load(self.out_dir / "encoder", camera=self.cfg.camera, variant=self.variant)
-        actor = Actor.load(folder / "actor.pt", folder / "actor.json")
+        actor, calibration = applied_calibration(encoder, Actor.load(folder / "actor.pt", folder / "actor.json"),
+                                                 run["stages"].get("calibrate"))
         timings = {s: float(run["stages"][s]["wall_s"]) for s in STAGES if s in run["stages"]}
         revisions = {s: run["stages"][s].get("git_revision") for s in STAGES if s in run["stages"]}
         report = export_policy(self.export_dir, encoder, actor, self.cfg, variant=self.variant,
                                curve=self.out_dir / "curve.csv", stage_wall_s=timings,
                                git_revisions={"run": run.get("git_revision"), **revisions},
-                               summary={k: v for k, v in run["stages"]["final"].items() if k != "skipped"})
+                               summary={k: v for k, v in run["stages"]["final"].items() if k != "skipped"},
+                               calibration=calibration)
         self.log(f"exported {self.export_dir} (ONNX max |torch - onnx| = {report['onnx_max_abs_diff']:.2e})")
         return {**report, "wall_s": time.perf_counter() - t0}
 
