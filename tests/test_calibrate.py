@@ -9,8 +9,14 @@ from cmrl_ti.agent.actor import Actor
 from cmrl_ti.config import ConfigError
 from cmrl_ti.config.io import load_config
 from cmrl_ti.represent.encoder import FrozenEncoder
-from cmrl_ti.train.calibrate import (applied_calibration, calibrate, calibration_key, choose_gain, memory_inputs,
-                                     scale_memory_input)
+from cmrl_ti.train.calibrate import (
+    applied_calibration,
+    calibrate,
+    calibration_key,
+    choose_gain,
+    memory_inputs,
+    scale_memory_input,
+)
 
 
 def _actor(obs_dim: int = 30, seed: int = 0) -> Actor:

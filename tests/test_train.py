@@ -359,7 +359,7 @@ def _memory_weights(folder: Path) -> tuple[torch.Tensor, torch.Tensor, slice]:
 
 
 def test_calibrate_stage_flies_each_gain_and_exports_the_chosen_one_folded(cmrl_run):
-    root, cfg, pipe, run = cmrl_run
+    root, _cfg, pipe, run = cmrl_run
     cal = run["stages"]["calibrate"]
     assert set(cal["failures"]) == {"1", "0.5"} and cal["flights"] == 8 and cal["gain"] == 1.0
     assert all(0 <= f <= 8 for f in cal["failures"].values())
@@ -374,7 +374,7 @@ def test_calibrate_stage_flies_each_gain_and_exports_the_chosen_one_folded(cmrl_
 def test_new_calibration_settings_redo_only_calibrate_and_export(cmrl_run, rt, tmp_path):
     import shutil
 
-    root, _, first, _ = cmrl_run
+    _root, _, first, _ = cmrl_run
     out = tmp_path / "cmrl"
     shutil.copytree(first.out_dir, out)
     cfg = tiny_cfg("train.calibrate.gains=[0.25]")  # one gain: taken without flying
