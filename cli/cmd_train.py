@@ -115,7 +115,8 @@ def run_pipeline(args: argparse.Namespace) -> int:
                       "final_success_std": final.get("final_success_std"),
                       "mean_fps": final.get("mean_fps"),
                       "iterations_to_0.77": final.get("iterations_to_0.77"),
-                      "iterations_to_0.90": final.get("iterations_to_0.90")}, indent=2, default=float))
+                      "iterations_to_0.90": final.get("iterations_to_0.90"),
+                      "memory_gain": run["stages"]["calibrate"].get("gain")}, indent=2, default=float))
     return 0
 
 

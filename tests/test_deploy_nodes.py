@@ -164,6 +164,7 @@ def test_record_then_finetune_exports_a_working_policy(tmp_path, rt):
     assert out["onnx_max_abs_diff"] <= 1e-4
     ft = read_manifest(tmp_path / "cmrl-ft")
     assert ft["training"]["finetuned_from"] == str(SHIPPED)
+    assert ft["calibration"] == read_manifest(SHIPPED)["calibration"]  # the folded gain is still on record
     assert (tmp_path / "cmrl-ft" / "actor.pt").read_bytes() == (SHIPPED / "actor.pt").read_bytes()  # actor frozen
     assert (tmp_path / "cmrl-ft" / "encoder" / "encoder.pt").read_bytes() != (SHIPPED / "encoder" / "encoder.pt").read_bytes()
     pol = load_policy(str(tmp_path / "cmrl-ft"), cfg)

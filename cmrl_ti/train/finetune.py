@@ -68,7 +68,8 @@ def finetune(data_dir: str | Path, policy_dir: str | Path, out_dir: str | Path, 
                    "lr_scale": lr_scale, "vae": vm, "memory": mm}
         report = export_policy(out_dir, new, actor, cfg, variant=manifest.get("variant", enc.variant),
                                curve=policy_dir / "curve.csv", stage_wall_s=manifest.get("stage_wall_s", {}),
-                               summary=json.loads(json.dumps(summary, default=str)))
+                               summary=json.loads(json.dumps(summary, default=str)),
+                               calibration=manifest.get("calibration"))  # the gain stays folded in the actor
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return {**summary, **report}
