@@ -84,6 +84,9 @@ reward:
   lambda_lat: -0.0005
   v_max_mps: 3.0
   min_log_distance_m: 0.05
+  approach_decel_mps2: 0.0
+  approach_speed_mps: 1.0
+  lambda_approach: -0.01
 episode:
   arrive_radius_m: 0.4
   max_episode_s: 100.0
@@ -178,6 +181,18 @@ train:
   eval_seed: 10000
   memory_features: latent_past
   memory_swap: 0.3
+  memory_hold: 0.0
+  calibrate:
+    gains:
+    - 1.0
+    - 0.75
+    - 0.5
+    - 0.25
+    - 0.0
+    repetitions: 4
+    flights: 250
+    seed: 20000
+    z: 2.0
   eval_protocol: validation
 deploy:
   max_speed_mps: 4.0
