@@ -388,6 +388,20 @@ def test_new_calibration_settings_redo_only_calibrate_and_export(cmrl_run, rt, t
     assert pipe.run()["stages"]["calibrate"]["skipped"]  # same settings, same actor: kept
 
 
+def test_interrupted_calibration_resumes_without_reflying_saved_gains(cmrl_run, rt, tmp_path):
+    import shutil
+
+    _, cfg, first, _ = cmrl_run
+    out = tmp_path / "cmrl"
+    shutil.copytree(first.out_dir, out)
+    stage = json.loads((out / "calibrate" / "stage.json").read_text())
+    (out / "calibrate" / "stage.json").unlink()  # killed after gain 1 was flown and saved
+    (out / "calibrate" / "gains.json").write_text(json.dumps({"key": stage["key"], "failures": {"1": 99}}))
+    run = _pipeline_beside(cfg, out, tmp_path / "policy", first, rt).run()
+    cal = run["stages"]["calibrate"]
+    assert cal["failures"]["1"] == 99 and cal["failures"]["0.5"] == stage["failures"]["0.5"]  # 0.5 flown again
+
+
 def _pipeline_beside(cfg, out, export, first, rt):
     """A pipeline on ``out`` sharing ``first``'s stages 1-3 and its periodic-check flights."""
     from cmrl_ti.train.pipeline import Pipeline
