@@ -497,3 +497,8 @@ def test_settings_added_later_keep_old_hashes_at_their_default(tmp_path):
     Pipeline(legacy, "cmrl", tmp_path / "old", progress=False)._check_run_folder()
     with pytest.raises(ValueError, match="another configuration"):
         Pipeline(plain, "cmrl", tmp_path / "old", progress=False)._check_run_folder()
+    # The calibrate stage keys itself: a run folder resumes under other calibration settings (and one made
+    # before the stage existed, whose hash never held them, resumes too).
+    recalibrated = load_config(None, ["scene.pool_size=6", "train.calibrate.gains=[1.0]"])
+    assert stage_keys(recalibrated) == stage_keys(plain)
+    Pipeline(recalibrated, "cmrl", tmp_path / "run", progress=False)._check_run_folder()
