@@ -358,33 +358,47 @@ def _memory_weights(folder: Path) -> tuple[torch.Tensor, torch.Tensor, slice]:
     return w[:, cols], w[:, keep], cols
 
 
-def test_calibrate_stage_flies_each_gain_and_exports_the_chosen_one_folded(cmrl_run):
+def test_calibrate_stage_flies_each_gain_and_exports_the_chosen_one(cmrl_run):
     root, _cfg, pipe, run = cmrl_run
     cal = run["stages"]["calibrate"]
-    assert set(cal["failures"]) == {"1", "0.5"} and cal["flights"] == 8 and cal["gain"] == 1.0
+    assert set(cal["failures"]) == {"1.0", "0.5"} and cal["flights"] == 8 and cal["gain"] == 1.0
     assert all(0 <= f <= 8 for f in cal["failures"].values())
+    saved = json.loads((pipe.out_dir / "calibrate" / "gains.json").read_text())
+    assert saved["failures"] == cal["failures"]  # each gain saved as it was flown
     assert read_manifest(root / "policies" / "cmrl")["calibration"]["gain"] == cal["gain"]
     trained_mem, trained_rest, cols = _memory_weights(pipe.out_dir)
     exported_mem, exported_rest, _ = _memory_weights(root / "policies" / "cmrl")
     assert cols.stop - cols.start == 8  # latent_past: the head's 8 latents after mu_t
-    torch.testing.assert_close(exported_mem, cal["gain"] * trained_mem)
-    assert torch.equal(exported_rest, trained_rest)
+    assert torch.equal(exported_mem, trained_mem) and torch.equal(exported_rest, trained_rest)  # gain 1
 
 
-def test_new_calibration_settings_redo_only_calibrate_and_export(cmrl_run, rt, tmp_path):
+def test_new_calibration_settings_redo_only_calibrate_and_export(cmrl_run, rt, tmp_path, monkeypatch):
     import shutil
 
-    _root, _, first, _ = cmrl_run
+    from cmrl_ti.train import calibrate as calibrate_module
+
+    _root, _, first, first_run = cmrl_run
     out = tmp_path / "cmrl"
     shutil.copytree(first.out_dir, out)
-    cfg = tiny_cfg("train.calibrate.gains=[0.25]")  # one gain: taken without flying
-    pipe = _pipeline_beside(cfg, out, tmp_path / "policy", first, rt)
+    trained_mem, trained_rest, _ = _memory_weights(out)
+    # Another z, the same flights: the saved counts are reused, nothing is flown again. A rule that takes the
+    # smallest gain makes the flown choice fold a gain below 1.
+    monkeypatch.setattr(calibrate_module, "choose_gain", lambda failures, z: min(failures))
+    lines = []
+    pipe = _pipeline_beside(tiny_cfg("train.calibrate.z=0"), out, tmp_path / "policy", first, rt, log=lines.append)
     run = pipe.run()
     assert all(run["stages"][s]["skipped"] for s in ("initial", "collect", "final"))
-    assert not run["stages"]["calibrate"].get("skipped") and run["stages"]["calibrate"]["gain"] == 0.25
-    trained_mem, _, _ = _memory_weights(out)
-    exported_mem, _, _ = _memory_weights(tmp_path / "policy")
-    torch.testing.assert_close(exported_mem, 0.25 * trained_mem)
+    cal = run["stages"]["calibrate"]
+    assert not cal.get("skipped") and cal["gain"] == 0.5
+    assert cal["failures"] == first_run["stages"]["calibrate"]["failures"]
+    assert not [line for line in lines if "flights failed" in line]
+    exported_mem, exported_rest, _ = _memory_weights(tmp_path / "policy")
+    torch.testing.assert_close(exported_mem, 0.5 * trained_mem)
+    assert torch.equal(exported_rest, trained_rest)
+    # One gain: taken without flying.
+    pipe = _pipeline_beside(tiny_cfg("train.calibrate.gains=[0.25]"), out, tmp_path / "policy", first, rt)
+    assert pipe.run()["stages"]["calibrate"]["gain"] == 0.25
+    torch.testing.assert_close(_memory_weights(tmp_path / "policy")[0], 0.25 * trained_mem)
     assert pipe.run()["stages"]["calibrate"]["skipped"]  # same settings, same actor: kept
 
 
@@ -396,18 +410,21 @@ def test_interrupted_calibration_resumes_without_reflying_saved_gains(cmrl_run, 
     shutil.copytree(first.out_dir, out)
     stage = json.loads((out / "calibrate" / "stage.json").read_text())
     (out / "calibrate" / "stage.json").unlink()  # killed after gain 1 was flown and saved
-    (out / "calibrate" / "gains.json").write_text(json.dumps({"key": stage["key"], "failures": {"1": 99}}))
-    run = _pipeline_beside(cfg, out, tmp_path / "policy", first, rt).run()
+    saved = json.loads((out / "calibrate" / "gains.json").read_text())
+    (out / "calibrate" / "gains.json").write_text(json.dumps({"key": saved["key"], "failures": {"1.0": 99}}))
+    lines = []
+    run = _pipeline_beside(cfg, out, tmp_path / "policy", first, rt, log=lines.append).run()
     cal = run["stages"]["calibrate"]
-    assert cal["failures"]["1"] == 99 and cal["failures"]["0.5"] == stage["failures"]["0.5"]  # 0.5 flown again
+    assert cal["failures"]["1.0"] == 99 and cal["failures"]["0.5"] == stage["failures"]["0.5"]  # 0.5 flown again
+    assert [line.split(":")[1] for line in lines if "flights failed" in line] == [" memory gain 0.5"]
 
 
-def _pipeline_beside(cfg, out, export, first, rt):
+def _pipeline_beside(cfg, out, export, first, rt, log=lambda s: None):
     """A pipeline on ``out`` sharing ``first``'s stages 1-3 and its periodic-check flights."""
     from cmrl_ti.train.pipeline import Pipeline
 
     pipe = Pipeline(cfg, "cmrl", out, export_dir=export, shared_dir=first.shared_dir, device=rt.torch_device,
-                    progress=False, log=lambda s: None)
+                    progress=False, log=log)
     pipe._eval_plan = first._eval_plan
     return pipe
 
@@ -497,8 +514,7 @@ def test_settings_added_later_keep_old_hashes_at_their_default(tmp_path):
     Pipeline(legacy, "cmrl", tmp_path / "old", progress=False)._check_run_folder()
     with pytest.raises(ValueError, match="another configuration"):
         Pipeline(plain, "cmrl", tmp_path / "old", progress=False)._check_run_folder()
-    # The calibrate stage keys itself: a run folder resumes under other calibration settings (and one made
-    # before the stage existed, whose hash never held them, resumes too).
+    # The calibrate stage keys itself: a run folder resumes under other calibration settings.
     recalibrated = load_config(None, ["scene.pool_size=6", "train.calibrate.gains=[1.0]"])
     assert stage_keys(recalibrated) == stage_keys(plain)
     Pipeline(recalibrated, "cmrl", tmp_path / "run", progress=False)._check_run_folder()

@@ -185,7 +185,7 @@ class CalibrateConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class TrainConfig:
-    """The five-stage pipeline (``cmrl train --variant``)."""
+    """The six-stage pipeline (``cmrl train --variant``)."""
 
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """PPO, shared by both policy stages."""

@@ -1,1 +1,1 @@
-"""Policy training: PPO on rsl-rl, the five-stage pipeline and export."""
+"""Policy training: PPO on rsl-rl, the six-stage pipeline and export."""

@@ -1,9 +1,9 @@
 """The calibrate stage: how loudly the memory variants' actor hears its LSTM, chosen at nominal size.
 
-A memory variant's actor reads ``[s_t, mu_t, z~]``, where ``z~`` comes from the LSTM
-(:attr:`~cmrl_ti.represent.encoder.FrozenEncoder.memory_columns`). Among thin poles that memory knows less
-than the current frame, and the actor trained with swapped memories still trusts it too much
-(``docs/experiments.md``, E27b). Scaling the memory input around the actor's normaliser mean,
+A memory variant's actor reads ``[s_t, mu_t, z~]`` (``latent_*`` readouts; ``[s_t, h_t]`` with ``hidden``),
+where ``z~`` (``h_t``) comes from the LSTM (:attr:`~cmrl_ti.represent.encoder.FrozenEncoder.memory_columns`).
+Among thin poles that memory knows less than the current frame, and the actor trained with swapped memories
+still trusts it too much (``docs/experiments.md``, E27b). Scaling the memory input around the actor's normaliser mean,
 ``z~ -> m + g (z~ - m)``, turns it down without retraining.
 
 The normalised input ``(z~ - m) / (s + eps)`` then scales by ``g``, so the gain folds exactly into the first
@@ -73,19 +73,37 @@ def choose_gain(failures: Mapping[float, int], z: float) -> float:
     return max(ok)
 
 
-def calibration_key(actor: Actor, settings: CalibrateConfig, seed: int) -> str:
-    """What a calibration depends on: the actor's weights, the settings and the layouts' seed."""
+def calibration_key(actor: Actor, settings: CalibrateConfig, seed: int, *, flights_only: bool = False) -> str:
+    """What a calibration depends on: the actor's weights, the flights (repetitions, flights per layout, the
+    layouts' seed) and, unless ``flights_only`` (what one gain's failure count depends on), the gains and z.
+    """
     from ..represent.checkpoint import content_hash
 
     weights = {k: v.detach().cpu().contiguous() for k, v in actor.state_dict().items()}
-    config = {"actor": actor.config(), "seed": seed,
-              "settings": {k: getattr(settings, k) for k in ("gains", "repetitions", "flights", "z")}}
+    keys = ("repetitions", "flights") if flights_only else ("gains", "repetitions", "flights", "z")
+    config = {"actor": actor.config(), "seed": seed, "settings": {k: getattr(settings, k) for k in keys}}
     return content_hash(weights, config)[:16]
+
+
+def gain_label(gain: float) -> str:
+    """A gain as a JSON key (``repr``, so that every float reads back exactly)."""
+    return repr(float(gain))
+
+
+def gains_to_fly(encoder: FrozenEncoder, settings: CalibrateConfig, done: Mapping[float, int] | None = None
+                 ) -> list[float]:
+    """The gains :func:`calibrate` flies, largest first: none without a memory or with a single gain (taken as
+    it is), else those not in ``done``.
+    """
+    if memory_inputs(encoder) is None or len(settings.gains) == 1:
+        return []
+    return [g for g in sorted(settings.gains, reverse=True) if g not in (done or {})]
 
 
 def calibrate(encoder: FrozenEncoder, actor: Actor, cfg: Config, *, device: torch.device | str = "cpu",
               done: Mapping[float, int] | None = None, on_gain: Callable[[float, int, float], None] | None = None,
-              plan_cache=None, progress: Callable[[float, int], None] | None = None) -> dict[str, Any]:
+              plan_cache=None, progress: Callable[[float, int], None] | None = None,
+              log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Fly the validation flights at each of ``cfg.train.calibrate.gains`` and choose one.
 
     Args:
@@ -97,10 +115,12 @@ def calibrate(encoder: FrozenEncoder, actor: Actor, cfg: Config, *, device: torc
         on_gain: ``on_gain(gain, failures, wall_s)`` after each gain (to save progress).
         plan_cache: Folder of cached flight plans (None: build in this process).
         progress: ``progress(gain, finished_flights)`` while flying.
+        log: Called with one line per gain flown.
 
     Returns:
-        ``{"gain", "failures" {gain: count}, "flights", "seed", "z", "wall_s"}``; without a memory, or with a
-        single gain, nothing is flown and ``"flights"`` is 0.
+        ``{"gain", "failures" {gain_label(gain): count}, "flights" (per gain), "seed", "z", "repetitions",
+        "flights_per_layout", "wall_s"}``; without a memory, or with a single gain, nothing is flown,
+        ``"flights"`` is 0 and ``"reason"`` says why.
     """
     from ..evaluate.plan_cache import cached_plan
     from ..evaluate.protocol import build_plan, make_protocol
@@ -115,28 +135,32 @@ def calibrate(encoder: FrozenEncoder, actor: Actor, cfg: Config, *, device: torc
         return {**base, "gain": gain, "failures": {}, "flights": 0, "wall_s": 0.0,
                 "reason": "no memory input" if columns is None else "a single gain"}
     t0 = time.perf_counter()
-    spec = make_protocol("validation", seed=seed, repetitions=settings.repetitions, flights=settings.flights)
-    plan = cached_plan(spec, cfg, plan_cache, lambda: build_plan(spec, cfg, workers=1))
     failures = {float(g): int(f) for g, f in (done or {}).items() if float(g) in settings.gains}
-    for gain in sorted(settings.gains, reverse=True):
-        if gain in failures:
-            continue
+    left = gains_to_fly(encoder, settings, failures)
+    if left:
+        spec = make_protocol("validation", seed=seed, repetitions=settings.repetitions, flights=settings.flights)
+        plan = cached_plan(spec, cfg, plan_cache, lambda: build_plan(spec, cfg, workers=1))
+    for gain in left:
         t1 = time.perf_counter()
         policy = ActorPolicy(encoder.fresh(), scale_memory_input(actor, columns, gain), f"gain {gain:g}")
         rows, _, _ = evaluate([(policy.name, policy)], plan, cfg, device, samples_per_preset=0,
                               progress=None if progress is None else (lambda _, k, g=gain: progress(g, k)))
         failures[gain] = sum(not r["success"] for r in rows)
+        wall_s = time.perf_counter() - t1
         if on_gain is not None:
-            on_gain(gain, failures[gain], time.perf_counter() - t1)
-    return {**base, "gain": choose_gain(failures, settings.z), "failures": failures, "flights": plan.size,
-            "wall_s": time.perf_counter() - t0}
+            on_gain(gain, failures[gain], wall_s)
+        if log is not None:
+            log(f"calibrate: memory gain {gain:g}: {failures[gain]} of {plan.size} flights failed "
+                f"({wall_s / 60:.1f} min)")
+    return {**base, "gain": choose_gain(failures, settings.z), "wall_s": time.perf_counter() - t0,
+            "failures": {gain_label(g): f for g, f in failures.items()}, "flights": flights_per_gain(settings)}
 
 
 def applied_calibration(encoder: FrozenEncoder, actor: Actor,
                         result: Mapping[str, Any] | None) -> tuple[Actor, dict[str, Any]]:
     """The actor to export (``result["gain"]`` folded in) and what the manifest records of the calibration.
 
-    ``result`` is the calibrate stage's record (None: a run from before the stage existed, exported at gain 1).
+    ``result`` is the calibrate stage's record (None, for a direct caller without one: exported at gain 1).
     """
     if result is None:
         return actor, {"gain": 1.0, "reason": "not calibrated"}
@@ -173,12 +197,9 @@ def calibrate_policy(policy_dir, out_dir, cfg: Config, *, device: torch.device |
     encoder = FrozenEncoder.load(policy_dir / "encoder", camera=cfg.camera, device=device)
     actor = Actor.load(policy_dir / "actor.pt", policy_dir / "actor.json", device)
     with progress_bar(progress) as bar:
-        gains = cfg.train.calibrate.gains
-        n = flights_per_gain(cfg.train.calibrate) * len(gains) if encoder.memory is not None and len(gains) > 1 else 0
+        n = flights_per_gain(cfg.train.calibrate) * len(gains_to_fly(encoder, cfg.train.calibrate))
         task = bar.add_task(f"calibrate {policy_dir}", total=n, info="")
-        result = calibrate(encoder, actor, cfg, device=device, progress=lambda _, k: bar.advance(task, k),
-                           on_gain=lambda g, f, w: log(f"memory gain {g:g}: {f} failed ({w / 60:.1f} min)"))
-    result["failures"] = {f"{g:g}": f for g, f in result["failures"].items()}
+        result = calibrate(encoder, actor, cfg, device=device, progress=lambda _, k: bar.advance(task, k), log=log)
     actor, record = applied_calibration(encoder, actor.cpu(), result)
     stage_wall_s = {**manifest.get("stage_wall_s", {}), "calibrate": result["wall_s"]}
     revisions = {**manifest.get("stage_git_revisions", {}), "calibrate": git_revision()}

@@ -427,41 +427,38 @@ class Pipeline:
         """Fly the final actor at each memory gain (resumable per gain); redone when the actor or the settings
         change (``calibrate/stage.json`` holds their key).
         """
-        from .calibrate import calibrate, calibration_key, flights_per_gain
+        from .calibrate import calibrate, calibration_key, flights_per_gain, gain_label, gains_to_fly
 
         folder, settings = self.out_dir / "calibrate", self.cfg.train.calibrate
         encoder = FrozenEncoder.load(self.out_dir / "encoder", camera=self.cfg.camera, variant=self.variant,
                                      device=self.device)
         actor = Actor.load(self.out_dir / "final" / "actor.pt", self.out_dir / "final" / "actor.json", self.device)
         key = calibration_key(actor, settings, self.cfg.seed + settings.seed)
+        flights_key = calibration_key(actor, settings, self.cfg.seed + settings.seed, flights_only=True)
         if redo and folder.exists():
             shutil.rmtree(folder)
         if (done := read_stage(folder)) is not None and done.get("key") == key:
             return {**done, "skipped": True}
         progress_file = folder / "gains.json"
         saved = json.loads(progress_file.read_text()) if progress_file.is_file() else {}
-        flown = {float(g): int(f) for g, f in saved.get("failures", {}).items()} if saved.get("key") == key else {}
+        flown = ({float(g): int(f) for g, f in saved.get("failures", {}).items()}
+                 if saved.get("key") == flights_key else {})  # counts stay valid when only the gain list changes
         if flown:
             self.log(f"calibrate: resuming, gains {', '.join(f'{g:g}' for g in flown)} already flown")
         folder.mkdir(parents=True, exist_ok=True)
-        per_gain = flights_per_gain(settings)
-        left = [g for g in settings.gains if g not in flown] if encoder.memory is not None else []
         with progress_bar(self.progress) as bar:
-            task = bar.add_task(f"stage 5/6 calibrate ({self.variant})",
-                                total=per_gain * len(left) if len(settings.gains) > 1 else 0, info="")
+            task = bar.add_task(f"stage 5/6 calibrate ({self.variant})", info="",
+                                total=flights_per_gain(settings) * len(gains_to_fly(encoder, settings, flown)))
 
-            def on_gain(gain: float, failures: int, wall_s: float) -> None:
+            def on_gain(gain: float, failures: int, _wall_s: float) -> None:
                 flown[gain] = failures
                 atomic_write_text(progress_file, json.dumps(
-                    {"key": key, "failures": {f"{g:g}": f for g, f in flown.items()}}, indent=2) + "\n")
-                self.log(f"calibrate: memory gain {gain:g}: {failures} of {per_gain} flights failed "
-                         f"({wall_s / 60:.1f} min)")
+                    {"key": flights_key, "failures": {gain_label(g): f for g, f in flown.items()}}, indent=2) + "\n")
 
             result = calibrate(encoder, actor, self.cfg, device=self.device, done=flown, on_gain=on_gain,
-                               progress=lambda _, k: bar.advance(task, k))
+                               progress=lambda _, k: bar.advance(task, k), log=self.log)
         self.log(f"calibrate: memory gain {result['gain']:g}" + (f" ({result['reason']})" if "reason" in result
                                                                  else ""))
-        result["failures"] = {f"{g:g}": f for g, f in result["failures"].items()}
         return _finish(folder, {**result, "key": key})
 
     def _stage_export(self, redo: bool) -> dict[str, Any]:
