@@ -37,41 +37,13 @@ from .sim import (
 )
 from .train import CalibrateConfig, CoverageConfig, PolicyStageConfig, PPOConfig, TrainConfig
 
-__all__ = [
-    "CAMERA_PROFILES",
-    "MAX_BATCH_PIXELS",
-    "MAX_ENVS",
-    "MAX_IMAGE_SIDE_PX",
-    "SAMPLING_MODES",
-    "SCENE_PRESETS",
-    "TEST_PRESETS",
-    "AirframeConfig",
-    "ArenaConfig",
-    "CalibrateConfig",
-    "CameraConfig",
-    "CollisionAwareConfig",
-    "Config",
-    "ConfigError",
-    "CoverageConfig",
-    "DeployConfig",
-    "DepthNoiseConfig",
-    "DynamicsConfig",
-    "EpisodeConfig",
-    "FitConfig",
-    "MemoryConfig",
-    "PPOConfig",
-    "PoleRowConfig",
-    "PolicyStageConfig",
-    "RepresentConfig",
-    "RewardConfig",
-    "SceneConfig",
-    "ScenePreset",
-    "TrainConfig",
-    "VAEConfig",
-    "camera_profile",
-    "check",
-    "scene_preset",
-]
+__all__ = ["CAMERA_PROFILES", "MAX_BATCH_PIXELS", "MAX_ENVS", "MAX_IMAGE_SIDE_PX", "SAMPLING_MODES", "SCENE_PRESETS",
+           "TEST_PRESETS",
+           "AirframeConfig", "ArenaConfig", "CalibrateConfig", "CameraConfig", "CollisionAwareConfig", "Config",
+           "ConfigError", "CoverageConfig", "DeployConfig", "DepthNoiseConfig", "DynamicsConfig", "EpisodeConfig",
+           "FitConfig", "MemoryConfig", "PPOConfig", "PoleRowConfig", "PolicyStageConfig", "RepresentConfig",
+           "RewardConfig", "SceneConfig", "ScenePreset", "TrainConfig", "VAEConfig", "camera_profile", "check",
+           "scene_preset"]
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -102,7 +102,7 @@ def gains_to_fly(encoder: FrozenEncoder, settings: CalibrateConfig, done: Mappin
 
 def calibrate(encoder: FrozenEncoder, actor: Actor, cfg: Config, *, device: torch.device | str = "cpu",
               done: Mapping[float, int] | None = None, on_gain: Callable[[float, int, float], None] | None = None,
-              plan_cache=None, progress: Callable[[float, int], None] | None = None,
+              progress: Callable[[float, int], None] | None = None,
               log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Fly the validation flights at each of ``cfg.train.calibrate.gains`` and choose one.
 
@@ -113,7 +113,6 @@ def calibrate(encoder: FrozenEncoder, actor: Actor, cfg: Config, *, device: torc
         device: Torch device.
         done: Failure counts of gains already flown (a resumed calibration skips them).
         on_gain: ``on_gain(gain, failures, wall_s)`` after each gain (to save progress).
-        plan_cache: Folder of cached flight plans (None: build in this process).
         progress: ``progress(gain, finished_flights)`` while flying.
         log: Called with one line per gain flown.
 
@@ -122,7 +121,6 @@ def calibrate(encoder: FrozenEncoder, actor: Actor, cfg: Config, *, device: torc
         "flights_per_layout", "wall_s"}``; without a memory, or with a single gain, nothing is flown,
         ``"flights"`` is 0 and ``"reason"`` says why.
     """
-    from ..evaluate.plan_cache import cached_plan
     from ..evaluate.protocol import build_plan, make_protocol
     from ..evaluate.runner import evaluate
 
@@ -139,7 +137,7 @@ def calibrate(encoder: FrozenEncoder, actor: Actor, cfg: Config, *, device: torc
     left = gains_to_fly(encoder, settings, failures)
     if left:
         spec = make_protocol("validation", seed=seed, repetitions=settings.repetitions, flights=settings.flights)
-        plan = cached_plan(spec, cfg, plan_cache, lambda: build_plan(spec, cfg, workers=1))
+        plan = build_plan(spec, cfg, workers=1)
     for gain in left:
         t1 = time.perf_counter()
         policy = ActorPolicy(encoder.fresh(), scale_memory_input(actor, columns, gain), f"gain {gain:g}")
