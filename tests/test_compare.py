@@ -6,16 +6,18 @@ import copy
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
-from scipy.stats import ttest_ind
+from scipy.stats import ttest_ind, wilcoxon
 from test_report import make_summary
 
 from cmrl_ti.cli.main import main
 from cmrl_ti.evaluate import compare, report
 
 
-def one_run(tmp_path, name, rates, *, seed=0, policy="runs/x/policy"):
-    """A results folder holding one policy whose success rate per preset is ``rates[preset]``."""
+def one_run(tmp_path, name, rates, *, seed=0, policy="runs/x/policy", layouts=None):
+    """A results folder holding one policy whose success rate per preset is ``rates[preset]``; ``layouts``
+    (preset -> one list of per-repetition rates per radius, ascending) sets the per-layout rates."""
     summary = make_summary()
     entry = summary["results"]["policies/cmrl"]
     summary["policies"] = [policy]
@@ -24,6 +26,8 @@ def one_run(tmp_path, name, rates, *, seed=0, policy="runs/x/policy"):
     for preset, rate in rates.items():
         res = copy.deepcopy(entry[preset])
         res["success_rate"] = {"mean": rate, "std": 0.0, "per_repetition": [rate, rate]}
+        for radius_rates, key in zip((layouts or {}).get(preset, ()), sorted(res["radii"], key=float)):
+            res["radii"][key]["success_rate"]["per_repetition"] = list(radius_rates)
         summary["results"][policy][preset] = res
     folder = tmp_path / name
     folder.mkdir()
@@ -81,6 +85,30 @@ def test_single_runs_have_no_spread_and_no_test(tmp_path):
     assert result["results"]["ultra-small"]["B"]["p_vs_reference"] is None
     line = next(x for x in compare.format_compare_table(result).splitlines() if x.startswith("| Ultra-small"))
     assert "**0.900 (1)**" in line and "-0.100" in line and "p=" not in line
+
+
+def test_pairs_layouts_and_tests_their_differences(tmp_path):
+    # two radii x two repetitions per preset in make_summary; the layouts are (radius, repetition) pairs
+    a = one_run(tmp_path, "a", {"extra-large": 0.95}, layouts={"extra-large": [[1.0, 0.8], [1.0, 1.0]]})
+    b1 = one_run(tmp_path, "b1", {"extra-large": 0.98}, layouts={"extra-large": [[1.0, 1.0], [0.9, 1.0]]})
+    b2 = one_run(tmp_path, "b2", {"extra-large": 0.98}, layouts={"extra-large": [[1.0, 0.9], [1.0, 1.0]]})
+    result = compare.compare(compare.load_scores([f"A={a}", f"B={b1}", f"B={b2}"]))
+    lay = result["results"]["extra-large"]["B"]["layouts_vs_reference"]
+    diff = np.array([1.0, 0.95, 0.95, 1.0]) - np.array([1.0, 0.8, 1.0, 1.0])  # B's runs averaged per layout
+    assert lay["layouts"] == 4
+    assert lay["mean_diff"] == pytest.approx(diff.mean())
+    assert lay["p"] == pytest.approx(wilcoxon(diff[diff != 0]).pvalue)
+    lo, hi = lay["ci95"]
+    assert diff.min() <= lo <= lay["mean_diff"] <= hi <= diff.max()
+    assert "layouts_vs_reference" not in result["results"]["extra-large"]["A"]
+    line = next(x for x in compare.format_compare_table(result).splitlines() if x.startswith("| Extra-large"))
+    assert line.rstrip(" |").endswith(f"[{lo:+.4f}, {hi:+.4f}] (p={lay['p']:.2f}), 4")
+
+
+def test_layout_pairing_is_left_out_when_layouts_tie_or_do_not_match():
+    assert compare._layout_paired([(1.0, 0.5)], [(1.0, 0.5)])["p"] is None  # every layout ties: no test
+    assert compare._layout_paired([(1.0, 0.5)], [(1.0, 0.5, 1.0)]) is None
+    assert compare._layout_paired([()], [()]) is None
 
 
 def test_refuses_runs_flown_on_different_flights(tmp_path):

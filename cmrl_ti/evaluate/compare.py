@@ -8,6 +8,13 @@ gives each label's mean, standard deviation and range over its runs per preset, 
 label against the first one. Runs are only compared on identical flights: every entry of one preset must
 come from the same protocol (name, seed, repetitions, flights) and camera.
 
+The same flights also allow a second, paired question: is a difference the luck of the layouts drawn? A
+preset's failures cluster in a few layouts (one (radius, repetition) pair each), so the effective sample is
+the layouts, not the flights. For every label against the first, :func:`compare` pairs the per-layout success
+rates (averaged over each label's runs) and gives the mean per-layout difference with a bootstrap 95 %
+interval over layouts and a Wilcoxon signed-rank p-value. That interval speaks for the layouts of this
+protocol seed only; the Welch test speaks for the training runs.
+
 Everything here works on results.json documents (:func:`cmrl_ti.evaluate.report.validate_results`); nothing
 imports the simulator. matplotlib and scipy are imported inside the functions that need them.
 """
@@ -39,6 +46,9 @@ class RunScore:
     """Mean over repetitions of the per-repetition success rate (results.json ``success_rate.mean``)."""
     protocol: tuple
     """(name, seed, repetitions, flights, camera profile, width, height, sampling): equal means equal flights."""
+    layout_rates: tuple[float, ...] = ()
+    """Success rate per layout, radii in ascending order and repetitions within each (results.json
+    ``radii[*].success_rate.per_repetition``); empty when the document lacks them."""
 
 
 def parse_run_spec(text: str) -> tuple[str, Path, str | None]:
@@ -83,8 +93,15 @@ def scores_from_results(label: str, summary: dict, policy: str | None, where: st
     key = (proto["name"], proto["seed"], proto["repetitions"], proto["flights"],
            cam["profile"], cam["width_px"], cam["height_px"], cam["sampling"])
     results = summary["results"][name]
-    return [RunScore(label, f"{where}:{name}", preset, float(results[preset]["success_rate"]["mean"]), key)
+    return [RunScore(label, f"{where}:{name}", preset, float(results[preset]["success_rate"]["mean"]), key,
+                     _layout_rates(results[preset]))
             for preset in proto["presets"] if preset in results]  # in protocol order, as cmrl eval's table
+
+
+def _layout_rates(preset_result: dict) -> tuple[float, ...]:
+    """Per-layout success rates of one preset entry, radii ascending, repetitions in order."""
+    radii = sorted(preset_result.get("radii", {}).values(), key=lambda r: r["radius_m"])
+    return tuple(float(v) for r in radii for v in r["success_rate"]["per_repetition"])
 
 
 def load_scores(specs: Sequence[str]) -> list[RunScore]:
@@ -121,13 +138,40 @@ def _welch_p(a: Sequence[float], b: Sequence[float]) -> float | None:
     return float(ttest_ind(a, b, equal_var=False).pvalue)
 
 
+def _layout_paired(values: Sequence[Sequence[float]], reference: Sequence[Sequence[float]], *,
+                   resamples: int = 10_000, seed: int = 0) -> dict | None:
+    """Per-layout success of a label (its runs averaged) minus the reference's, paired by layout.
+
+    Returns ``{"layouts", "mean_diff", "ci95", "p"}`` (bootstrap percentile interval over layouts, Wilcoxon
+    signed-rank p over the non-zero differences, None when every layout ties), or None when the layouts are
+    missing or differ in number.
+    """
+    import numpy as np
+
+    if not values or not reference or any(len(v) != len(reference[0]) for v in (*values, *reference)) \
+            or not reference[0]:
+        return None
+    diff = np.mean(np.asarray(values, float), axis=0) - np.mean(np.asarray(reference, float), axis=0)  # (L,)
+    rng = np.random.default_rng(seed)
+    boot = diff[rng.integers(0, len(diff), (resamples, len(diff)))].mean(axis=1)
+    nonzero = diff[diff != 0]
+    p = None
+    if len(nonzero):
+        from scipy.stats import wilcoxon
+
+        p = float(wilcoxon(nonzero).pvalue)
+    return {"layouts": len(diff), "mean_diff": float(diff.mean()),
+            "ci95": [float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))], "p": p}
+
+
 def compare(scores: Sequence[RunScore], presets: Sequence[str] | None = None) -> dict:
     """Group ``scores`` by label and preset.
 
     Returns a JSON-ready dict (format :data:`COMPARE_FORMAT`): ``labels`` in first-seen order, ``presets``, and
     ``results[preset][label]`` with ``runs``, ``mean``, ``std`` (sample std over runs, None for one run),
     ``min``, ``max``, ``values``, ``sources`` and, for every label but the first, ``diff_vs_reference`` (its mean
-    minus the first label's) and ``p_vs_reference`` (Welch, None where it cannot be computed).
+    minus the first label's), ``p_vs_reference`` (Welch, None where it cannot be computed) and
+    ``layouts_vs_reference`` (:func:`_layout_paired`: the difference paired over layouts, or None).
 
     Raises:
         ValueError: when no score is left, a requested preset has none, or the entries of one preset were
@@ -151,6 +195,7 @@ def compare(scores: Sequence[RunScore], presets: Sequence[str] | None = None) ->
                              f"repetitions, flights, camera differ): {shown}")
         by_label = {}
         reference: list[float] | None = None
+        reference_layouts: list[tuple[float, ...]] = []
         for label in labels:
             mine = [s for s in here if s.label == label]
             if not mine:
@@ -158,10 +203,11 @@ def compare(scores: Sequence[RunScore], presets: Sequence[str] | None = None) ->
             values = [s.success_rate for s in mine]
             entry = _stats(values) | {"sources": [s.source for s in mine]}
             if label == labels[0]:
-                reference = values
+                reference, reference_layouts = values, [s.layout_rates for s in mine]
             elif reference is not None:
                 entry["diff_vs_reference"] = entry["mean"] - statistics.fmean(reference)
                 entry["p_vs_reference"] = _welch_p(values, reference)
+                entry["layouts_vs_reference"] = _layout_paired([s.layout_rates for s in mine], reference_layouts)
             by_label[label] = entry
         results[preset] = by_label
     return {"format": COMPARE_FORMAT, "labels": labels, "presets": chosen, "results": results}
@@ -173,7 +219,8 @@ def format_compare_table(comparison: dict) -> str:
     """
     labels, ref = comparison["labels"], comparison["labels"][0]
     others = labels[1:]
-    header = ["Environment"] + [f"{lab} (runs)" for lab in labels] + [f"{lab} − {ref} (p)" for lab in others]
+    header = (["Environment"] + [f"{lab} (runs)" for lab in labels] + [f"{lab} − {ref} (p)" for lab in others]
+              + [f"{lab} − {ref} by layout: 95 % (p)" for lab in others])
     body = []
     for preset in comparison["presets"]:
         res = comparison["results"][preset]
@@ -195,10 +242,22 @@ def format_compare_table(comparison: dict) -> str:
                 continue
             p = e["p_vs_reference"]
             diffs.append(f"{e['diff_vs_reference']:+.3f}" + (f" (p={p:.2f})" if p is not None else ""))
-        body.append([preset_display_name(preset), *_bold_best(means, cells), *diffs])
+        paired = []
+        for lab in others:
+            lay = (res.get(lab) or {}).get("layouts_vs_reference")
+            if lay is None:
+                paired.append(_DASH)
+                continue
+            lo, hi = lay["ci95"]
+            paired.append(f"[{lo:+.4f}, {hi:+.4f}]" + (f" (p={lay['p']:.2f})" if lay["p"] is not None else "")
+                          + f", {lay['layouts']}")
+        body.append([preset_display_name(preset), *_bold_best(means, cells), *diffs, *paired])
     caption = ("Success rate over training runs: mean ± sample std [min–max] (number of runs) of each run's "
-               "success rate on the same flights; best mean in bold. The last columns: difference of means to "
-               f"{ref}, and the two-sided Welch t-test p-value (shown with at least two runs on each side).")
+               "success rate on the same flights; best mean in bold. Then the difference of means to "
+               f"{ref}, and the two-sided Welch t-test p-value over runs (shown with at least two runs on each "
+               "side). Last, the same difference paired over layouts (each label's runs averaged per layout): "
+               "bootstrap 95 % interval of the mean per-layout difference, Wilcoxon signed-rank p, number of "
+               "layouts. It measures the luck of this protocol seed's layouts, not of the training runs.")
     return "\n".join(_markdown(header, body)) + "\n\n" + caption + "\n"
 
 

@@ -23,7 +23,6 @@ from typing import Any
 import numpy as np
 
 from ..fileio import atomic_write, atomic_write_text
-from ..task.rollout import OUTCOMES
 
 RESULTS_FORMAT = "cmrl-results/1"
 """Value of the ``"format"`` key of results.json."""
@@ -150,12 +149,20 @@ def _results_text(summary: dict) -> str:
 # ----------------------------------------------------------------------------------------------------------------------
 
 
+def _outcomes() -> tuple[str, ...]:
+    """The flight outcomes (:data:`cmrl_ti.task.rollout.OUTCOMES`), imported on first use: the rollout module
+    pulls in torch and the simulator, which reading or comparing results documents does not need."""
+    from ..task.rollout import OUTCOMES
+
+    return OUTCOMES
+
+
 def _csv_cell(column: str, value: Any, where: str) -> str:
     if column in _STR_COLUMNS:
         if not isinstance(value, str) or not value:
             raise ValueError(f"{where}: {column}: expected a non-empty string, got {value!r}")
-        if column == "outcome" and value not in OUTCOMES:
-            raise ValueError(f"{where}: outcome: expected one of {', '.join(OUTCOMES)}, got {value!r}")
+        if column == "outcome" and value not in _outcomes():
+            raise ValueError(f"{where}: outcome: expected one of {', '.join(_outcomes())}, got {value!r}")
         return value
     if column in _BOOL_COLUMNS:
         if not isinstance(value, (bool, np.bool_)):
