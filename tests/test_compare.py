@@ -109,6 +109,7 @@ def test_layout_pairing_is_left_out_when_layouts_tie_or_do_not_match():
     assert compare._layout_paired([(1.0, 0.5)], [(1.0, 0.5)])["p"] is None  # every layout ties: no test
     assert compare._layout_paired([(1.0, 0.5)], [(1.0, 0.5, 1.0)]) is None
     assert compare._layout_paired([()], [()]) is None
+    assert (compare._p_text(0.001), compare._p_text(0.07)) == ("p<0.01", "p=0.07")
 
 
 def test_refuses_runs_flown_on_different_flights(tmp_path):

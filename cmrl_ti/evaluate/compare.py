@@ -213,6 +213,10 @@ def compare(scores: Sequence[RunScore], presets: Sequence[str] | None = None) ->
     return {"format": COMPARE_FORMAT, "labels": labels, "presets": chosen, "results": results}
 
 
+def _p_text(p: float) -> str:
+    return f"p={p:.2f}" if p >= 0.005 else "p<0.01"
+
+
 def format_compare_table(comparison: dict) -> str:
     """Markdown: one row per preset, one column per label (mean ± std [min-max], n), best mean in bold, then the
     difference of every other label to the first with its Welch p-value.
@@ -241,7 +245,7 @@ def format_compare_table(comparison: dict) -> str:
                 diffs.append(_DASH)
                 continue
             p = e["p_vs_reference"]
-            diffs.append(f"{e['diff_vs_reference']:+.3f}" + (f" (p={p:.2f})" if p is not None else ""))
+            diffs.append(f"{e['diff_vs_reference']:+.3f}" + (f" ({_p_text(p)})" if p is not None else ""))
         paired = []
         for lab in others:
             lay = (res.get(lab) or {}).get("layouts_vs_reference")
@@ -249,7 +253,7 @@ def format_compare_table(comparison: dict) -> str:
                 paired.append(_DASH)
                 continue
             lo, hi = lay["ci95"]
-            paired.append(f"[{lo:+.4f}, {hi:+.4f}]" + (f" (p={lay['p']:.2f})" if lay["p"] is not None else "")
+            paired.append(f"[{lo:+.4f}, {hi:+.4f}]" + (f" ({_p_text(lay['p'])})" if lay["p"] is not None else "")
                           + f", {lay['layouts']}")
         body.append([preset_display_name(preset), *_bold_best(means, cells), *diffs, *paired])
     caption = ("Success rate over training runs: mean ± sample std [min–max] (number of runs) of each run's "

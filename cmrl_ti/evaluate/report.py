@@ -151,7 +151,8 @@ def _results_text(summary: dict) -> str:
 
 def _outcomes() -> tuple[str, ...]:
     """The flight outcomes (:data:`cmrl_ti.task.rollout.OUTCOMES`), imported on first use: the rollout module
-    pulls in torch and the simulator, which reading or comparing results documents does not need."""
+    pulls in torch and the simulator, which reading or comparing results documents does not need.
+    """
     from ..task.rollout import OUTCOMES
 
     return OUTCOMES
