@@ -85,6 +85,11 @@ def test_single_runs_have_no_spread_and_no_test(tmp_path):
     assert result["results"]["ultra-small"]["B"]["p_vs_reference"] is None
     line = next(x for x in compare.format_compare_table(result).splitlines() if x.startswith("| Ultra-small"))
     assert "**0.900 (1)**" in line and "-0.100" in line and "p=" not in line
+    c = one_run(tmp_path, "c", {"ultra-small": 0.8969})
+    d = one_run(tmp_path, "d", {"ultra-small": 0.8991})  # equal at two decimals, not at the three shown
+    line = next(x for x in compare.format_compare_table(compare.compare(compare.load_scores([f"C={c}", f"D={d}"])))
+                .splitlines() if x.startswith("| Ultra-small"))
+    assert "| 0.897 (1) |" in line and "**0.899 (1)**" in line
 
 
 def test_pairs_layouts_and_tests_their_differences(tmp_path):

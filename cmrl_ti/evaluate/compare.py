@@ -255,7 +255,7 @@ def format_compare_table(comparison: dict) -> str:
             lo, hi = lay["ci95"]
             paired.append(f"[{lo:+.4f}, {hi:+.4f}]" + (f" ({_p_text(lay['p'])})" if lay["p"] is not None else "")
                           + f", {lay['layouts']}")
-        body.append([preset_display_name(preset), *_bold_best(means, cells), *diffs, *paired])
+        body.append([preset_display_name(preset), *_bold_best(means, cells, 3), *diffs, *paired])
     caption = ("Success rate over training runs: mean ± sample std [min–max] (number of runs) of each run's "
                "success rate on the same flights; best mean in bold. Then the difference of means to "
                f"{ref}, and the two-sided Welch t-test p-value over runs (shown with at least two runs on each "

@@ -254,9 +254,9 @@ def policy_display_names(policies: Sequence[str]) -> list[str]:
     return short if len(set(short)) == len(short) else list(policies)
 
 
-def _bold_best(values: Sequence[float | None], texts: list[str]) -> list[str]:
-    """Bold the cells whose value, as displayed (2 decimals), is the row's highest; ties all bold."""
-    shown = [None if v is None else round(v, 2) for v in values]
+def _bold_best(values: Sequence[float | None], texts: list[str], decimals: int = 2) -> list[str]:
+    """Bold the cells whose value, as displayed (``decimals`` decimals), is the row's highest; ties all bold."""
+    shown = [None if v is None else round(v, decimals) for v in values]
     best = max((v for v in shown if v is not None), default=None)
     return [f"**{t}**" if v is not None and v == best else t for v, t in zip(shown, texts)]
 
