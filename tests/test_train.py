@@ -479,6 +479,33 @@ def test_final_stage_pool_gets_pole_rows_and_stages_1_2_do_not(rt, tmp_path):
     assert sum(s.num_cylinders for s in final) > sum(s.num_cylinders for s in first)
 
 
+def test_stage_2_can_fly_the_final_pool(rt, tmp_path, monkeypatch):
+    """train.coverage.pool=final records stage 2 in the final stage's pool (rows included): the dataset and
+    everything fitted on it get keys of their own, which follow the final pool's settings; stage 1 is shared."""
+    from cmrl_ti.baselines.reactive import ReactiveController
+    from cmrl_ti.represent.dataset import read_manifest as read_dataset_manifest
+    from cmrl_ti.train.pipeline import Pipeline, stage_keys
+
+    rows = "train.final_rows.fraction=0.3"
+    stage, final = tiny_cfg(rows), tiny_cfg(rows, "train.coverage.pool=final")
+    a, b = stage_keys(stage), stage_keys(final)
+    assert a["initial"] == b["initial"]
+    assert {k for k in a if a[k] != b[k]} == {"dataset", "vae-ca", "vae-raw", "lstm-ca", "lstm-raw"}
+    assert stage_keys(tiny_cfg("train.final_rows.fraction=0.5", "train.coverage.pool=final"))["dataset"] != b["dataset"]
+    assert stage_keys(tiny_cfg("train.final_rows.fraction=0.5"))["dataset"] == a["dataset"]
+
+    pipe = Pipeline(final, "cmrl", tmp_path / "run", device=rt.torch_device, progress=False, log=lambda s: None)
+    monkeypatch.setattr(pipe, "initial_policy", lambda: ReactiveController(final))
+    pools = []
+    monkeypatch.setattr(pipe, "final_pool", lambda: pools.append("final") or Pipeline.final_pool(pipe))
+    monkeypatch.setattr(pipe, "pool", lambda: pools.append("stage") or Pipeline.pool(pipe))
+    info = pipe._collect(False)
+    assert pools[0] == "final" and info["episodes"] == final.train.collect_episodes
+    assert read_dataset_manifest(pipe.shared("dataset") / "data")["collect"]["pool"] == "final"
+    with pytest.raises(ValueError, match="pool"):
+        tiny_cfg("train.coverage.pool=test")
+
+
 def test_settings_added_later_keep_old_hashes_at_their_default(tmp_path):
     """A new option at its default leaves stage keys and the run-folder hash as they were; set, it changes
     only the stages it feeds (here the LSTMs), and an existing run folder refuses the other configuration."""

@@ -139,6 +139,10 @@ class CoverageConfig:
     """Episodes whose start and goal lie next to the same side wall."""
     wall_band_m: tuple[float, float] = (7.5, 9.3)
     """|x| range of those starts and goals (walls at x = +-10 m)."""
+    pool: str = "stage"
+    """Scenes the episodes fly in: ``stage`` (the pool of stages 1-2, the paper's) or ``final`` (the final
+    stage's pool, ``train.final_radius_range_m`` and ``train.final_rows``: its rows of poles are the wide
+    surfaces the final policy meets, which the representation then sees too)."""
 
     def __post_init__(self) -> None:
         fr = (self.noisy_fraction, self.yaw_fraction, self.wall_fraction)
@@ -148,6 +152,7 @@ class CoverageConfig:
         check(0 <= self.yaw_offset_max_deg <= 180, "yaw_offset_max_deg", "must be in [0, 180]")
         lo, hi = self.wall_band_m
         check(0 <= lo <= hi, "wall_band_m", f"need 0 <= low <= high, got {self.wall_band_m}")
+        check(self.pool in ("stage", "final"), "pool", f"must be stage or final, got {self.pool!r}")
 
 
 @dataclass(frozen=True, kw_only=True)

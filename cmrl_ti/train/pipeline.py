@@ -53,7 +53,8 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("represent", "memory", "thin_weight"): 0.0, ("represent", "memory", "thin_width_px"): 5,
     ("represent", "memory", "thin_step"): 0.05, ("train", "memory_features"): "hidden",
     ("train", "memory_swap"): 0.0, ("train", "memory_hold"): 0.0, ("reward", "approach_decel_mps2"): 0.0,
-    ("reward", "approach_speed_mps"): 1.0, ("reward", "lambda_approach"): -0.01}
+    ("reward", "approach_speed_mps"): 1.0, ("reward", "lambda_approach"): -0.01,
+    ("train", "coverage", "pool"): "stage"}
 """Settings added after run folders existed -> the behaviour before they did: they enter the hashes only when
 set away from that value, so that a new option leaves every existing run folder and shared artifact resumable
 by the same command (and a changed default gets new folders, never an old run's)."""
@@ -81,8 +82,11 @@ def stage_keys(cfg: Config) -> dict[str, str]:
     world = {k: d[k] for k in ("scene", "arena", "camera", "airframe", "dynamics", "reward", "episode")}
     initial = _hash("initial", world, d["train"]["ppo"], d["train"]["initial"], d["num_envs"], d["seed"],
                     d["represent"]["vae"]["latent_dim"], d["represent"]["memory"]["hidden_dim"])
+    pool = ()  # stage 2 in the final stage's pool depends on that pool's settings too
+    if cfg.train.coverage.pool == "final":
+        pool = (d["train"]["final_radius_range_m"], d["train"]["final_rows"])
     dataset = _hash("dataset", initial, d["train"]["collect_episodes"], d["train"]["collect_envs"],
-                    d["represent"]["ca"], d["train"]["coverage"])
+                    d["represent"]["ca"], d["train"]["coverage"], *pool)
     keys = {"initial": f"initial-{initial}", "dataset": f"dataset-{dataset}"}
     for target in ("ca", "raw"):
         vae = _hash("vae", target, dataset, d["represent"]["vae"])
@@ -330,12 +334,14 @@ class Pipeline:
                 shutil.rmtree(folder)
             t0 = time.perf_counter()
             cfg, tc = self.cfg, self.cfg.train
-            world = World(cfg, self.pool(), num_envs=min(tc.collect_envs, tc.collect_episodes), device=self.device,
+            pool = self.final_pool() if tc.coverage.pool == "final" else self.pool()
+            world = World(cfg, pool, num_envs=min(tc.collect_envs, tc.collect_episodes), device=self.device,
                           seed=cfg.seed + 1)
             ca = CollisionAwareProcessor(cfg.camera, cfg.represent.ca, self.device)
             writer = DatasetWriter(folder / "data", manifest_extra={
                 "camera": camera_signature(cfg.camera), "config": to_dict(cfg), "policy": "initial",
-                "collect": {"envs": world.num_envs, "seed": cfg.seed, "preset": cfg.scene.preset}})
+                "collect": {"envs": world.num_envs, "seed": cfg.seed, "preset": cfg.scene.preset,
+                            "pool": tc.coverage.pool}})
             with progress_bar(self.progress) as bar:
                 task = bar.add_task("stage 2/6 collect", total=tc.collect_episodes, info="episodes")
                 manifest = collect(world, self.initial_policy(), ca, episodes=tc.collect_episodes, writer=writer,
