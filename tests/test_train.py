@@ -479,6 +479,20 @@ def test_final_stage_pool_gets_pole_rows_and_stages_1_2_do_not(rt, tmp_path):
     assert sum(s.num_cylinders for s in final) > sum(s.num_cylinders for s in first)
 
 
+def test_stage_1_below_its_stop_success_warns(rt, tmp_path):
+    """Two iterations cannot reach the stop success: the stage says so in the log and in its stage.json."""
+    from cmrl_ti.train.pipeline import Pipeline
+
+    cfg = tiny_cfg("train.initial.stop_success=1.0")
+    lines = []
+    pipe = Pipeline(cfg, "cmrl", tmp_path / "run", device=rt.torch_device, progress=False, log=lines.append)
+    pipe._eval_plan = small_eval_plan(cfg)
+    info = pipe._stage_initial(False)
+    assert info["final_success_mean"] < 1.0 and info["reached_stop_success"] is False
+    assert any(line.startswith("warning: stage 1 ended below its stop success 1.00") for line in lines)
+    assert json.loads((pipe.shared("initial") / "stage.json").read_text())["reached_stop_success"] is False
+
+
 def test_stage_2_can_fly_the_final_pool(rt, tmp_path, monkeypatch):
     """train.coverage.pool=final records stage 2 in the final stage's pool (rows included): the dataset and
     everything fitted on it get keys of their own, which follow the final pool's settings; stage 1 is shared."""

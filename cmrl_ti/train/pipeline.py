@@ -305,7 +305,14 @@ class Pipeline:
                 actor.save(folder / "actor.pt", folder / "actor.json")
                 self.log(f"initial policy: {summary['iterations']} iterations, eval success "
                          f"{summary['final_success_mean']:.2f} ({summary['wall_s'] / 60:.1f} min)")
-                return _finish(folder, {**summary, "folder": str(folder), "session_wall_s": time.perf_counter() - t0})
+                stop = self.cfg.train.initial.stop_success
+                reached = stop is None or summary["final_success_mean"] >= stop
+                if not reached:
+                    self.log(f"warning: stage 1 ended below its stop success {stop:.2f}; stage 2 records this "
+                             f"weaker policy (longer, hovering episodes). A larger train.initial.max_iterations "
+                             f"(in a new run folder) gives stage 1 more time.")
+                return _finish(folder, {**summary, "folder": str(folder), "reached_stop_success": reached,
+                                        "session_wall_s": time.perf_counter() - t0})
 
             return _on_main(save)
 
