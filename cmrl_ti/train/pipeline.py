@@ -306,7 +306,8 @@ class Pipeline:
                 self.log(f"initial policy: {summary['iterations']} iterations, eval success "
                          f"{summary['final_success_mean']:.2f} ({summary['wall_s'] / 60:.1f} min)")
                 stop = self.cfg.train.initial.stop_success
-                reached = stop is None or summary["final_success_mean"] >= stop
+                last_success = summary["final_success_mean"]  # None when the stage never evaluated
+                reached = stop is None or last_success is None or last_success >= stop
                 if not reached:
                     self.log(f"warning: stage 1 ended below its stop success {stop:.2f}; stage 2 records this "
                              f"weaker policy (longer, hovering episodes). A larger train.initial.max_iterations "
