@@ -342,3 +342,31 @@ def test_pole_rows_are_nominal_poles_in_walls_that_keep_the_min_gap_to_everythin
     assert generate_pool(cfg, 4, seed=3, rows=dataclasses.replace(rows, scene_share=0.0)) == plain
     with pytest.raises(ConfigError, match="fraction"):
         PoleRowConfig(fraction=1.5)
+
+
+def test_goal_rows_turn_only_the_cylinders_near_the_goal_area_into_rows():
+    from cmrl_ti.config import PoleRowConfig
+    from cmrl_ti.sim.scene import _pole_rows
+
+    cfg = dataclasses.replace(Config(), scene=SceneConfig(radius_range_m=(2.0, 2.0)))
+    cyl = generate_pool(cfg, 1, seed=5)[0].cylinders_m
+    diameters = scene_preset("nominal").diameter_range_m
+    rows = PoleRowConfig(goal_fraction=1.0, length_range_m=(3.0, 10.0))
+    out = _pole_rows(cyl, rows, diameters, ARENA, np.random.default_rng(0))
+    # the band a row centred near the goal area can reach: the area, its margin and half the longest row
+    reach = rows.goal_margin_m + 0.5 * rows.length_range_m[1]
+    far = lambda c: c[(c[:, 1] < ARENA.goal_min_m[1] - reach) | (c[:, 1] > ARENA.goal_max_m[1] + reach)]
+    near = lambda c: c[(c[:, 1] >= ARENA.goal_min_m[1] - rows.goal_margin_m)
+                       & (c[:, 1] <= ARENA.goal_max_m[1] + rows.goal_margin_m)]
+    assert len(far(cyl)) > 0 and sorted(map(tuple, far(out))) == sorted(map(tuple, far(cyl)))  # untouched
+    assert len(near(out)) > 2 * len(near(cyl))  # the cylinders there became rows of several poles
+    assert rows.active and not PoleRowConfig().active
+    # at most ``fraction`` it changes nothing: the same draws give the same layout
+    plain = PoleRowConfig(fraction=0.3)
+    assert np.array_equal(_pole_rows(cyl, plain, diameters, ARENA, np.random.default_rng(1)),
+                          _pole_rows(cyl, dataclasses.replace(plain, goal_fraction=0.3), diameters, ARENA,
+                                     np.random.default_rng(1)))
+    with pytest.raises(ConfigError, match="goal_fraction"):
+        PoleRowConfig(goal_fraction=-0.1)
+    with pytest.raises(ConfigError, match="goal_margin_m"):
+        PoleRowConfig(goal_margin_m=-1.0)

@@ -177,9 +177,23 @@ class PoleRowConfig:
     """Free gap between neighbouring poles of a row, uniform per row (below the drone's width)."""
     min_poles: int = 3
     """Shortest row kept."""
+    goal_fraction: float = 0.0
+    """Share of the cylinders near the goal area (centre within ``goal_margin_m`` of it) that become rows,
+    where it exceeds ``fraction``: wide obstacles next to the goals, a nominal-size stand-in for the goals
+    tucked between large cylinders where extra-large flights hover (E35a in ``docs/experiments.md``). 0 (the
+    default) leaves the layouts as ``fraction`` alone makes them."""
+    goal_margin_m: float = 3.0
+    """How far outside the arena's goal area (in x and y) a cylinder's centre counts as near it."""
+
+    @property
+    def active(self) -> bool:
+        """Whether any cylinder can become a row."""
+        return self.fraction > 0 or self.goal_fraction > 0
 
     def __post_init__(self) -> None:
         check(0 <= self.fraction <= 1, "fraction", f"must be in [0, 1], got {self.fraction}")
+        check(0 <= self.goal_fraction <= 1, "goal_fraction", f"must be in [0, 1], got {self.goal_fraction}")
+        check(self.goal_margin_m >= 0, "goal_margin_m", f"must be >= 0, got {self.goal_margin_m}")
         check(0 <= self.scene_share <= 1, "scene_share", f"must be in [0, 1], got {self.scene_share}")
         for name in ("length_range_m", "gap_range_m"):
             lo, hi = getattr(self, name)

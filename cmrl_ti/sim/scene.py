@@ -449,7 +449,8 @@ def _longest_run(mask: np.ndarray) -> tuple[int, int]:
 
 def _pole_rows(cyl: np.ndarray, rows: PoleRowConfig, diameter_range_m: tuple[float, float], arena: ArenaConfig,
                rng: np.random.Generator) -> np.ndarray:
-    """Replace ``rows.fraction`` of the cylinders by rows of poles (see :class:`PoleRowConfig`).
+    """Replace ``rows.fraction`` of the cylinders (``rows.goal_fraction`` near the goal area, where larger) by
+    rows of poles (see :class:`PoleRowConfig`).
 
     Rows are settled in a random order. Each is a straight line of poles centred on the cylinder it replaces,
     one diameter per row, neighbouring surfaces a drawn gap apart. Of its poles, only those with centres in
@@ -463,7 +464,13 @@ def _pole_rows(cyl: np.ndarray, rows: PoleRowConfig, diameter_range_m: tuple[flo
     Returns:
         Shape: (K', 3), the cylinders not chosen followed by each row's poles (or its original cylinder).
     """
-    chosen = np.flatnonzero(rng.random(len(cyl)) < rows.fraction)
+    share = np.full(len(cyl), rows.fraction)
+    if rows.goal_fraction > rows.fraction:
+        lo_goal = np.asarray(arena.goal_min_m[:2]) - rows.goal_margin_m
+        hi_goal = np.asarray(arena.goal_max_m[:2]) + rows.goal_margin_m
+        near_goal = np.all((cyl[:, :2] >= lo_goal) & (cyl[:, :2] <= hi_goal), axis=1)
+        share[near_goal] = rows.goal_fraction
+    chosen = np.flatnonzero(rng.random(len(cyl)) < share)
     if chosen.size == 0:
         return cyl
     chosen = rng.permutation(chosen)
@@ -505,7 +512,7 @@ def _layout(preset: str, radius_m: float, seed: int, arena: ArenaConfig, rows: P
     order = np.random.default_rng(order_ss).permutation(len(centres))
     radii, keep = _fit_radii(centres, radii, order, arena.min_gap_m, 0.5 * low_m)
     cyl = np.column_stack([centres, radii])[keep]
-    if rows is not None and rows.fraction > 0:
+    if rows is not None and rows.active:
         cyl = _pole_rows(cyl, rows, spec.diameter_range_m, arena, np.random.default_rng(rows_ss))
     start, goal, cyl = _place_endpoints(cyl, arena, np.random.default_rng(endpoint_ss))
     return cyl, start, goal
@@ -581,7 +588,7 @@ def generate_pool(cfg: Config, count: int, seed: int, *, progress: bool = False,
         raise ValueError(f"count must be an integer >= 0, got {count!r}")
     seeds = [derive_seed(seed, "scene-pool", i) for i in range(int(count))]
     radii = pool_radii_m(cfg, int(count), seed)
-    with_rows = [rows is not None and rows.fraction > 0
+    with_rows = [rows is not None and rows.active
                  and np.random.default_rng(derive_seed(seed, "pool-rows", i)).random() < rows.scene_share
                  for i in range(int(count))]
     items: Any = list(zip(seeds, radii, with_rows))

@@ -54,7 +54,8 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("represent", "memory", "thin_step"): 0.05, ("train", "memory_features"): "hidden",
     ("train", "memory_swap"): 0.0, ("train", "memory_hold"): 0.0, ("reward", "approach_decel_mps2"): 0.0,
     ("reward", "approach_speed_mps"): 1.0, ("reward", "lambda_approach"): -0.01,
-    ("train", "coverage", "pool"): "stage"}
+    ("train", "coverage", "pool"): "stage", ("train", "final_rows", "goal_fraction"): 0.0,
+    ("train", "final_rows", "goal_margin_m"): 3.0}
 """Settings added after run folders existed -> the behaviour before they did: they enter the hashes only when
 set away from that value, so that a new option leaves every existing run folder and shared artifact resumable
 by the same command (and a changed default gets new folders, never an old run's)."""
@@ -213,10 +214,10 @@ class Pipeline:
 
     def final_pool(self):
         """The final stage's pool: ``train.final_radius_range_m`` in place of the scene's radius range, and
-        ``train.final_rows`` (the same pool as stages 1-2 when the range is None and the rows' fraction 0).
+        ``train.final_rows`` (the same pool as stages 1-2 when the range is None and the rows are off).
         """
         rng, rows = self.cfg.train.final_radius_range_m, self.cfg.train.final_rows
-        if rng is None and rows.fraction == 0:
+        if rng is None and not rows.active:
             return self.pool()
         if self._final_pool is None:
             import dataclasses
