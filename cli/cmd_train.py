@@ -1,5 +1,6 @@
 """``cmrl train --variant V --out runs/NAME``: the six-stage pipeline; ``cmrl train vae|lstm``: one
-representation stage on a recorded dataset; ``cmrl train calibrate``: the calibrate stage on an exported policy.
+representation stage on a recorded dataset; ``cmrl train calibrate``: the calibrate stage on an exported policy;
+``cmrl train ensemble``: several seeds' policy folders joined into one.
 """
 
 from __future__ import annotations
@@ -73,6 +74,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--out", required=True, help="new policy folder (may be --policy itself: replaced whole)")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.set_defaults(func=run_calibrate)
+    e = tsub.add_parser("ensemble", parents=[config_options()],
+                        help="join policy folders of one variant and one encoder into one (mean action)",
+                        description="Average the actors of two or more exported policy folders that share one "
+                                    "frozen encoder (PPO seeds trained with `cmrl train --encoder DIR --seed S`) "
+                                    "into one actor, exactly, and export it as an ordinary policy folder. Each "
+                                    "member keeps its own memory gain. The configuration recorded is the first "
+                                    "member's config.yaml unless --config is given.")
+    e.add_argument("--policy", required=True, nargs="+", help="two or more policy folders, e.g. runs/cmrl-s*/policy")
+    e.add_argument("--out", required=True, help="new policy folder")
+    e.set_defaults(func=run_ensemble)
 
 
 def run_pipeline(args: argparse.Namespace) -> int:
@@ -146,6 +157,24 @@ def run_calibrate(args: argparse.Namespace) -> int:
     output_dir(args.out)
     rt = runtime.init(args.device, cpu_threads=args.threads)
     out = calibrate_policy(args.policy, args.out, cfg, device=rt.torch_device, progress=not args.no_progress)
+    print(json.dumps(out, indent=2, default=float))
+    return 0
+
+
+def run_ensemble(args: argparse.Namespace) -> int:
+    from cmrl_ti import runtime
+    from cmrl_ti.train.ensemble import check_members, ensemble_policy
+
+    check_members(args.policy)  # before any work: refuses what cannot be averaged
+    first = Path(args.policy[0])
+    if args.config is None:
+        args.config = str(first / "config.yaml")
+        if not Path(args.config).is_file():
+            raise CommandError(f"--policy {first}: not a policy folder with a config.yaml (or pass --config)")
+    cfg = build_config(args)
+    output_dir(args.out)
+    runtime.init(args.device, cpu_threads=args.threads)
+    out = ensemble_policy(args.policy, args.out, cfg)
     print(json.dumps(out, indent=2, default=float))
     return 0
 

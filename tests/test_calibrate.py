@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cmrl_ti.agent.actor import Actor
+from cmrl_ti.agent.actor import Actor, average_actors
 from cmrl_ti.config import ConfigError
 from cmrl_ti.config.io import load_config
 from cmrl_ti.represent.encoder import FrozenEncoder
@@ -39,6 +39,36 @@ def test_folded_gain_equals_scaling_the_inputs_around_the_normaliser_mean(gain):
         got = scale_memory_input(actor, cols, gain)(x)
     torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
     assert torch.equal(actor(x), _actor()(x))  # the actor given is left as it was
+
+
+def test_averaged_actors_fly_the_mean_of_their_members_outputs():
+    """Members with their own normalisers and widths; the result is one plain actor that saves and reloads."""
+    members = [_actor(seed=s) for s in range(3)]
+    torch.manual_seed(9)
+    wide = Actor(30, (24, 4), "elu")
+    wide.obs_mean.copy_(torch.randn(30))
+    members.append(wide.eval())
+    merged = average_actors(members)
+    assert merged.hidden_dims == (16 * 3 + 24, 8 * 3 + 4)
+    x = torch.randn(2000, 30) * 3
+    with torch.no_grad():
+        expected = torch.stack([m(x) for m in members]).mean(0)
+        torch.testing.assert_close(merged(x), expected, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(merged.obs_mean, torch.stack([m.obs_mean for m in members]).mean(0))
+        # the shared normaliser keeps the memory gain meaningful: gain 0 on the ensemble silences those inputs
+        cols = slice(22, 30)
+        silenced = x.clone()
+        silenced[:, cols] = merged.obs_mean[cols]
+        torch.testing.assert_close(scale_memory_input(merged, cols, 0.0)(x), merged(silenced), atol=1e-5, rtol=1e-5)
+
+
+def test_averaging_refuses_a_single_actor_or_members_that_do_not_fit():
+    with pytest.raises(ValueError, match="at least two"):
+        average_actors([_actor()])
+    with pytest.raises(ValueError, match="differ"):
+        average_actors([_actor(), _actor(obs_dim=31)])
+    with pytest.raises(ValueError, match="differ"):
+        average_actors([_actor(), Actor(30, (16,), "elu")])
 
 
 def test_folded_gain_rejects_negative_gains():

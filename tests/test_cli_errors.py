@@ -70,6 +70,11 @@ CASES = {
     "deploy record --out FILE": ["deploy", "record", "--out", "f"],
     "dataset collect --out DATASET": ["dataset", "collect", "--policy", "baseline/reactive", "--out", "data"],
     "deploy record --out DATASET": ["deploy", "record", "--out", "data"],
+    "train ensemble of one folder": ["train", "ensemble", "--policy", str(ROOT / "policies" / "cmrl"), "--out", "new"],
+    "train ensemble of one folder twice": ["train", "ensemble", "--policy", str(ROOT / "policies" / "cmrl"),
+                                           str(ROOT / "policies" / "cmrl"), "--out", "new"],
+    "train ensemble of two variants": ["train", "ensemble", "--policy", str(ROOT / "policies" / "cmrl"),
+                                      str(ROOT / "policies" / "merl"), "--out", "new"],
     # configuration files and values
     "--config broken YAML": ["scene", "generate", "--config", "broken.yaml", "--out", "new/s.json"],
     "--config DIR": ["scene", "generate", "--config", "d", "--out", "new/s.json"],

@@ -448,6 +448,43 @@ def test_calibrate_command_recalibrates_an_exported_policy_once(cmrl_run, rt, tm
         calibrate_policy(tmp_path / "cal", tmp_path / "again", tiny_cfg(), progress=False)
 
 
+def test_ensemble_command_joins_seeds_on_one_encoder(cmrl_run, rt, tmp_path):
+    """Two members on one encoder (the export and a copy at gain 0.5) -> one folder flying their mean action."""
+    from cmrl_ti.agent.actor import Actor
+    from cmrl_ti.represent.encoder import FrozenEncoder
+    from cmrl_ti.train.calibrate import calibrate_policy
+    from cmrl_ti.train.ensemble import check_members, ensemble_policy
+    from cmrl_ti.train.export import export_policy
+
+    root, cfg, _, _ = cmrl_run
+    first = root / "policies" / "cmrl"
+    second = tmp_path / "half"
+    calibrate_policy(first, second, tiny_cfg("train.calibrate.gains=[0.5]"), progress=False, log=lambda s: None)
+    out = ensemble_policy([first, second], tmp_path / "ens", cfg)
+    assert out["member_gains"] == [1.0, 0.5] and out["onnx_max_abs_diff"] <= 1e-4
+    manifest = read_manifest(tmp_path / "ens")
+    assert [m["folder"] for m in manifest["training"]["ensemble"]] == [str(first), str(second)]
+    assert manifest["stage_wall_s"]["final"] == 2 * read_manifest(first)["stage_wall_s"]["final"]
+    members = [Actor.load(f / "actor.pt", f / "actor.json") for f in (first, second)]
+    joined = Actor.load(tmp_path / "ens" / "actor.pt", tmp_path / "ens" / "actor.json")
+    x = joined.obs_mean + torch.randn(500, joined.obs_dim)
+    with torch.no_grad():
+        torch.testing.assert_close(joined(x), (members[0](x) + members[1](x)) / 2, atol=1e-5, rtol=1e-5)
+    assert load_policy(str(tmp_path / "ens"), cfg, rt.torch_device) is not None
+    with pytest.raises(ValueError, match="already calibrated"):  # a member's gain is folded in already
+        calibrate_policy(tmp_path / "ens", tmp_path / "again", tiny_cfg(), progress=False)
+    # another encoder (one weight changed) cannot join
+    encoder = FrozenEncoder.load(first / "encoder", camera=cfg.camera)
+    with torch.no_grad():
+        next(encoder.vae.parameters()).add_(0.01)
+    export_policy(tmp_path / "other", encoder, members[0], cfg, variant="cmrl", curve=first / "curve.csv",
+                  stage_wall_s={}, summary={})
+    with pytest.raises(ValueError, match="different encoders"):
+        check_members([first, tmp_path / "other"])
+    with pytest.raises(ValueError, match="named twice"):
+        check_members([first, first])
+
+
 def test_final_stage_pool_uses_its_own_density_range(rt, tmp_path):
     """Stages 1-2 fly scene.radius_range_m; the final stage flies train.final_radius_range_m (nominal sizes)."""
     from cmrl_ti.train.pipeline import Pipeline

@@ -5,12 +5,14 @@ in a plain module with no rsl-rl dependency at inference. :class:`ActorPolicy` j
 :class:`~cmrl_ti.represent.encoder.FrozenEncoder` and an :class:`Actor` into the batched
 :class:`~cmrl_ti.agent.base.Policy` interface; its observation is built by
 :func:`cmrl_ti.task.vec_env.assemble_observation`, the function the training environment uses, so the two
-never drift apart. :func:`load_actor_policy` is the ``actor`` folder kind.
+never drift apart. :func:`load_actor_policy` is the ``actor`` folder kind. :func:`average_actors` joins
+several actors into one that outputs their mean (a seed ensemble, ``cmrl train ensemble``).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -102,6 +104,62 @@ class Actor(nn.Module):
         actor = cls(cfg["obs_dim"], tuple(cfg["hidden_dims"]), cfg["activation"], cfg["action_dim"], cfg["eps"])
         actor.load_state_dict(weights)
         return actor.to(device).eval().requires_grad_(False)
+
+
+def average_actors(actors: Sequence[Actor]) -> Actor:
+    """One :class:`Actor` whose output is the mean of ``actors``' outputs (an ensemble, exactly, up to float error).
+
+    The members sit side by side in block-diagonal layers (hidden sizes add up), each member's normaliser
+    folded into its first layer relative to a shared one: the members' mean ``obs_mean`` and ``obs_std``
+    (so that :func:`~cmrl_ti.train.calibrate.scale_memory_input` still scales around a normaliser mean). The
+    last layer averages. The result is a plain actor: saving, ONNX export, evaluation and deployment fly it
+    through the same code as any other.
+
+    Args:
+        actors: Two or more actors with the same ``obs_dim``, ``action_dim``, activation and depth.
+    """
+    actors = list(actors)
+    if len(actors) < 2:
+        raise ValueError(f"an ensemble needs at least two actors, got {len(actors)}")
+    first = actors[0]
+    for a in actors[1:]:
+        if (a.obs_dim, a.action_dim, a.activation, len(a.hidden_dims)) != (
+                first.obs_dim, first.action_dim, first.activation, len(first.hidden_dims)):
+            raise ValueError("the actors differ in inputs, outputs, activation or depth: "
+                             f"{first.config()} vs {a.config()}")
+    k = len(actors)
+    out = Actor(first.obs_dim, tuple(sum(a.hidden_dims[i] for a in actors) for i in range(len(first.hidden_dims))),
+                first.activation, first.action_dim, eps=first.eps)
+    mean = torch.stack([a.obs_mean.double().cpu() for a in actors]).mean(0)
+    std = torch.stack([a.obs_std.double().cpu() for a in actors]).mean(0)
+    out.obs_mean.copy_(mean)
+    out.obs_std.copy_(std)
+    dst = [m for m in out.mlp if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for layer in dst:
+            layer.weight.zero_()
+            layer.bias.zero_()
+        row = [0] * len(dst)  # where the next member's block starts in each layer's outputs
+        for a in actors:
+            src = [m for m in a.mlp if isinstance(m, nn.Linear)]
+            col = 0
+            for i, (d, s) in enumerate(zip(dst, src)):
+                w, b = s.weight.double().cpu(), s.bias.double().cpu()
+                if i == 0:  # (x - m_a) / (s_a + e_a) = (x - m) / (s + e) * r + (m - m_a) / (s_a + e_a)
+                    scale = 1.0 / (a.obs_std.double().cpu() + a.eps)
+                    b = b + w @ ((mean - a.obs_mean.double().cpu()) * scale)
+                    w = w * (scale * (std + out.eps))
+                if i == len(dst) - 1:
+                    d.weight[:, col:col + w.shape[1]] += (w / k).to(d.weight.dtype)
+                    d.bias += (b / k).to(d.bias.dtype)
+                else:
+                    rows = slice(row[i], row[i] + w.shape[0])
+                    cols = slice(None) if i == 0 else slice(col, col + w.shape[1])
+                    d.weight[rows, cols] = w.to(d.weight.dtype)
+                    d.bias[rows] = b.to(d.bias.dtype)
+                    col = row[i]
+                    row[i] += w.shape[0]
+    return out.to(first.obs_mean.device).eval()
 
 
 class ActorPolicy:

@@ -189,9 +189,10 @@ def calibrate_policy(policy_dir, out_dir, cfg: Config, *, device: torch.device |
     if manifest["kind"] != "actor":
         raise ValueError(f"{policy_dir} is a {manifest['kind']!r} policy; only trained (actor) policies calibrate")
     before = manifest.get("calibration") or {}
-    if float(before.get("gain", 1.0)) != 1.0:
-        raise ValueError(f"{policy_dir} is already calibrated (memory gain {before['gain']:g}); calibrate the "
-                         f"uncalibrated actor (its run folder's final/actor.pt, with cmrl train)")
+    gains = [float(before.get("gain", 1.0)), *(float(g) for g in before.get("member_gains", ()))]
+    if any(g != 1.0 for g in gains):
+        raise ValueError(f"{policy_dir} is already calibrated (memory gains {', '.join(f'{g:g}' for g in gains)}); "
+                         f"calibrate the uncalibrated actor (its run folder's final/actor.pt, with cmrl train)")
     encoder = FrozenEncoder.load(policy_dir / "encoder", camera=cfg.camera, device=device)
     actor = Actor.load(policy_dir / "actor.pt", policy_dir / "actor.json", device)
     with progress_bar(progress) as bar:
