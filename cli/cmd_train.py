@@ -145,15 +145,20 @@ def run_finetune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _policy_config(args: argparse.Namespace, folder: str):
+    """The configuration: ``--config`` if given, else the policy folder's ``config.yaml`` (with ``--set``)."""
+    if args.config is None:
+        args.config = str(Path(folder) / "config.yaml")
+        if not Path(args.config).is_file():
+            raise CommandError(f"--policy {folder}: not a policy folder with a config.yaml (or pass --config)")
+    return build_config(args)
+
+
 def run_calibrate(args: argparse.Namespace) -> int:
     from cmrl_ti import runtime
     from cmrl_ti.train.calibrate import calibrate_policy
 
-    if args.config is None:
-        args.config = str(Path(args.policy) / "config.yaml")
-        if not Path(args.config).is_file():
-            raise CommandError(f"--policy {args.policy}: not a policy folder with a config.yaml (or pass --config)")
-    cfg = build_config(args)
+    cfg = _policy_config(args, args.policy)
     output_dir(args.out)
     rt = runtime.init(args.device, cpu_threads=args.threads)
     out = calibrate_policy(args.policy, args.out, cfg, device=rt.torch_device, progress=not args.no_progress)
@@ -166,12 +171,7 @@ def run_ensemble(args: argparse.Namespace) -> int:
     from cmrl_ti.train.ensemble import check_members, ensemble_policy
 
     check_members(args.policy)  # before any work: refuses what cannot be averaged
-    first = Path(args.policy[0])
-    if args.config is None:
-        args.config = str(first / "config.yaml")
-        if not Path(args.config).is_file():
-            raise CommandError(f"--policy {first}: not a policy folder with a config.yaml (or pass --config)")
-    cfg = build_config(args)
+    cfg = _policy_config(args, args.policy[0])
     output_dir(args.out)
     runtime.init(args.device, cpu_threads=args.threads)
     out = ensemble_policy(args.policy, args.out, cfg)

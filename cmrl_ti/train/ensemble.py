@@ -69,7 +69,9 @@ def ensemble_policy(folders: Sequence[str | Path], out_dir: str | Path, cfg: Con
     for m in manifests:
         for stage, s in m.get("stage_wall_s", {}).items():
             wall[stage] = wall.get(stage, 0.0) + float(s)
-    gains = [m.get("calibration", {}).get("gain", 1.0) for m in manifests]
+    # every gain folded into the new actor (a member that is itself an ensemble brings its members' gains)
+    gains = [g for m in manifests for g in (m.get("calibration", {}).get("member_gains")
+                                             or [m.get("calibration", {}).get("gain", 1.0)])]
     report = export_policy(out_dir, encoder, actor, cfg, variant=str(manifests[0].get("variant")),
                            curve=folders[0] / "curve.csv", stage_wall_s=wall, summary={"ensemble": members},
                            calibration={"reason": "ensemble of calibrated members", "member_gains": gains})
