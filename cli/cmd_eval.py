@@ -46,6 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "sensor stress test: with point, a pole thinner than a pixel shows in some frames only); "
                         "default: the configuration's, which each policy must match")
     p.add_argument("--out", help="output folder, e.g. results/NAME")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (results and tables only)")
     p.set_defaults(func=run)
     esub = p.add_subparsers(dest="eval_command", required=False, metavar="[repr|compare]")
     r = esub.add_parser("repr", parents=[config_options()], help="representation quality of trained VAEs",
@@ -123,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     if args.protocol == "single-obstacle" and not args.scene:
         return run_single_obstacle(args, cfg, rt, console)
     t0 = time.perf_counter()
-    with progress_bar(console=console, info=False) as bar:
+    with progress_bar(not args.no_progress, console=console, info=False) as bar:
         if scene is not None:
             plan = plan_for_scene(scene, cfg, flights=args.flights or 1, seed=args.seed)
         else:
@@ -162,7 +163,7 @@ def run_single_obstacle(args: argparse.Namespace, cfg, rt, console) -> int:
 
     t0 = time.perf_counter()
     sop = build_single_obstacle_plan(cfg, flights=args.flights or 2, seed=args.seed)
-    with progress_bar(console=console, info=False) as bar:
+    with progress_bar(not args.no_progress, console=console, info=False) as bar:
         tasks = {p: bar.add_task(f"flying {p}", total=sop.plan.size) for p in args.policy}
         rows, _, _ = evaluate(policies_for(args, cfg, rt.torch_device), sop.plan, cfg, rt.torch_device,
                               batch_envs=args.batch_envs,

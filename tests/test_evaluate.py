@@ -215,7 +215,7 @@ def test_eval_cli_writes_every_output_deterministically(rt, tmp_path, capsys):
         assert img.ndim == 3 and img.std() > 0.05, png
 
 
-def test_eval_cli_flies_a_user_scene(rt, tmp_path):
+def test_eval_cli_flies_a_user_scene(rt, tmp_path, capsys):
     from cmrl_ti.cli.main import main
 
     scene = tmp_path / "mine.json"
@@ -228,6 +228,13 @@ def test_eval_cli_flies_a_user_scene(rt, tmp_path):
     assert summary["protocol"]["name"] == "scene"
     assert summary["results"]["baseline/reactive"]["custom"]["flights"] == 3
     assert (out / "trajectories.png").stat().st_size > 0
+    assert "flying baseline/reactive" in capsys.readouterr().err  # the progress bar, on stderr
+    quiet = tmp_path / "quiet"
+    assert main(["eval", "--policy", "baseline/reactive", "--scene", str(scene), "--flights", "3", "--no-progress",
+                 "--out", str(quiet)]) == 0
+    captured = capsys.readouterr()
+    assert "flying" not in captured.err and "Success rate" in captured.out
+    assert (quiet / "results.json").read_bytes() == (out / "results.json").read_bytes()
 
 
 def test_eval_cli_refuses_bad_policy_before_flying(rt, tmp_path, capsys):
