@@ -516,6 +516,49 @@ def test_final_stage_pool_gets_pole_rows_and_stages_1_2_do_not(rt, tmp_path):
     assert sum(s.num_cylinders for s in final) > sum(s.num_cylinders for s in first)
 
 
+def test_final_endpoint_clearance_reaches_stages_4_5_only(rt, tmp_path, monkeypatch):
+    """train.final_endpoint_clearance_m moves the final pool's endpoints, the final stage's world and its periodic
+    evaluation, exactly as the same arena.endpoint_clearance_m would there; stage 1-3 keys and pools keep 1.5 m."""
+    import numpy as np
+
+    import cmrl_ti.train.ppo as ppo_module
+    from cmrl_ti.train.pipeline import Pipeline, stage_keys
+
+    base = ["scene.pool_size=8", "train.final_rows.fraction=0"]
+    knob = load_config(None, [*base, "train.final_endpoint_clearance_m=0.5"])
+    whole = load_config(None, [*base, "arena.endpoint_clearance_m=0.5"])
+    plain = load_config(None, base)
+    pipe = Pipeline(knob, "cmrl", tmp_path / "run", device=rt.torch_device, progress=False)
+    assert pipe.cfg.arena.endpoint_clearance_m == 1.5 and pipe.final_cfg.arena.endpoint_clearance_m == 0.5
+    assert stage_keys(knob) == stage_keys(plain)
+    assert pipe.pool().scenes == Pipeline(plain, "cmrl", tmp_path / "p", device=rt.torch_device).pool().scenes
+    final = pipe.final_pool().scenes
+    assert final == Pipeline(whole, "cmrl", tmp_path / "w", device=rt.torch_device).final_pool().scenes
+    gaps = [(np.hypot(*(s.cylinders_m[:, :2] - np.asarray(p)[:2]).T) - s.cylinders_m[:, 2]).min()
+            for s in final for p in (s.start_m, s.goal_m)]
+    assert min(gaps) >= 0.5 and min(gaps) < 1.5  # closer than the arena allows, as far as the knob allows
+
+    monkeypatch.setattr(Pipeline, "_build_eval_plan", lambda self, cfg: ("plan", cfg.arena.endpoint_clearance_m))
+    assert pipe.eval_plan() == ("plan", 1.5) and pipe.final_eval_plan() == ("plan", 0.5)
+    same = Pipeline(plain, "cmrl", tmp_path / "same", device=rt.torch_device)
+    assert same.final_cfg is same.cfg and same.final_eval_plan() is same.eval_plan()
+
+    seen = []
+
+    class Trainer:  # records what each PPO stage would fly, then stops
+        def __init__(self, cfg, *args, eval_plan=None, **kwargs):
+            seen.append((cfg.arena.endpoint_clearance_m, eval_plan()))
+            raise StopIteration
+
+    monkeypatch.setattr(ppo_module, "PPOTrainer", Trainer)
+    for final_stage in (False, True):
+        with pytest.raises(StopIteration):
+            pipe._ppo(knob.train.final, None, tmp_path / "ppo", "x", None, final=final_stage)
+    assert seen == [(1.5, ("plan", 1.5)), (0.5, ("plan", 0.5))]
+    with pytest.raises(ValueError, match="final_endpoint_clearance_m"):
+        load_config(None, ["train.final_endpoint_clearance_m=-0.1"])
+
+
 def test_stage_1_below_its_stop_success_warns(rt, tmp_path):
     """Two iterations cannot reach the stop success: the stage says so in the log and in its stage.json."""
     from cmrl_ti.train.pipeline import Pipeline

@@ -216,6 +216,12 @@ class TrainConfig:
     :class:`~cmrl_ti.config.PoleRowConfig`): 30 % of the cylinders in half the scenes. Departure from the
     paper (none there; ``paper.yaml`` sets fraction 0), measured in ``docs/experiments.md`` (E11b, v3): it
     lifts mixed and extra-large for every variant; rows in every scene (E11) teach hovering."""
+    final_endpoint_clearance_m: float | None = None
+    """Stages 4-5 only (the final stage's pool and episodes, its periodic evaluation, the calibrate flights):
+    clearance from every cylinder surface to the starts and goals, in place of ``arena.endpoint_clearance_m``
+    (1.5 m, which the test presets keep); None: the arena's. With 0.75 a nominal pole next to a training goal
+    fills up to twice the view it does at 1.5 m. Not yet a default: measured in ``docs/experiments.md`` (E39,
+    E40) as ``--set arena.endpoint_clearance_m=0.75`` on runs with a given encoder, where it is the same."""
     eval_seed: int = 10_000
     """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
     memory_features: str = "latent_past"
@@ -252,6 +258,8 @@ class TrainConfig:
               f"must be >= 0 with memory_swap + memory_hold < 1, got {self.memory_hold}")
         check(self.collect_episodes >= 2, "collect_episodes", "must be >= 2 (one is held out)")
         check(self.collect_envs >= 1, "collect_envs", "must be >= 1")
+        check(self.final_endpoint_clearance_m is None or self.final_endpoint_clearance_m >= 0,
+              "final_endpoint_clearance_m", f"must be >= 0 or null, got {self.final_endpoint_clearance_m}")
         if self.final_radius_range_m is not None:
             lo, hi = self.final_radius_range_m
             check(0 < lo <= hi, "final_radius_range_m", f"need 0 < low <= high, got {self.final_radius_range_m}")

@@ -175,13 +175,15 @@ def calibrate_policy(policy_dir, out_dir, cfg: Config, *, device: torch.device |
     """Calibrate an exported, uncalibrated policy folder and export the result to ``out_dir``.
 
     For policies whose run folder is gone (the final stage's actor is the folder's ``actor.pt``); a run folder
-    calibrates itself with ``cmrl train`` (the calibrate stage). The manifest keeps the training record.
+    calibrates itself with ``cmrl train`` (the calibrate stage). The manifest keeps the training record. The
+    flights keep ``train.final_endpoint_clearance_m``, as the calibrate stage's do.
     """
     from pathlib import Path
 
     from ..agent.manifest import check_camera, read_manifest
     from ..progress import progress_bar
     from .export import export_policy, git_revision
+    from .pipeline import final_stage_config
 
     policy_dir, out_dir = Path(policy_dir), Path(out_dir)
     manifest = read_manifest(policy_dir)
@@ -198,7 +200,8 @@ def calibrate_policy(policy_dir, out_dir, cfg: Config, *, device: torch.device |
     with progress_bar(progress) as bar:
         n = flights_per_gain(cfg.train.calibrate) * len(gains_to_fly(encoder, cfg.train.calibrate))
         task = bar.add_task(f"calibrate {policy_dir}", total=n, info="")
-        result = calibrate(encoder, actor, cfg, device=device, progress=lambda _, k: bar.advance(task, k), log=log)
+        result = calibrate(encoder, actor, final_stage_config(cfg), device=device,
+                           progress=lambda _, k: bar.advance(task, k), log=log)
     actor, record = applied_calibration(encoder, actor.cpu(), result)
     stage_wall_s = {**manifest.get("stage_wall_s", {}), "calibrate": result["wall_s"]}
     revisions = {**manifest.get("stage_git_revisions", {}), "calibrate": git_revision()}

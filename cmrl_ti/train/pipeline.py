@@ -25,6 +25,7 @@ writes every file and exports, and the other ranks receive its results.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import hashlib
 import json
@@ -55,7 +56,7 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("train", "memory_swap"): 0.0, ("train", "memory_hold"): 0.0, ("reward", "approach_decel_mps2"): 0.0,
     ("reward", "approach_speed_mps"): 1.0, ("reward", "lambda_approach"): -0.01,
     ("train", "coverage", "pool"): "stage", ("train", "final_rows", "goal_fraction"): 0.0,
-    ("train", "final_rows", "goal_margin_m"): 3.0}
+    ("train", "final_rows", "goal_margin_m"): 3.0, ("train", "final_endpoint_clearance_m"): None}
 """Settings added after run folders existed -> the behaviour before they did: they enter the hashes only when
 set away from that value, so that a new option leaves every existing run folder and shared artifact resumable
 by the same command (and a changed default gets new folders, never an old run's)."""
@@ -75,6 +76,17 @@ def _hashed_settings(cfg: Config) -> dict[str, Any]:
         if section[path[-1]] == before:
             del section[path[-1]]
     return d
+
+
+def final_stage_config(cfg: Config) -> Config:
+    """The configuration that stages 4-5 fly (the final stage's pool and episodes, its periodic evaluation, the
+    calibrate flights): ``cfg`` with ``train.final_endpoint_clearance_m``, when set, in place of
+    ``arena.endpoint_clearance_m``. Stages 1-3 and every test flight keep the arena's clearance.
+    """
+    clearance = cfg.train.final_endpoint_clearance_m
+    if clearance is None or clearance == cfg.arena.endpoint_clearance_m:
+        return cfg
+    return dataclasses.replace(cfg, arena=dataclasses.replace(cfg.arena, endpoint_clearance_m=clearance))
 
 
 def stage_keys(cfg: Config) -> dict[str, str]:
@@ -151,6 +163,7 @@ class Pipeline:
             raise ValueError("under torchrun, join the job with cmrl_ti.train.distributed.setup(device) before "
                              "building a Pipeline (cmrl train does)")
         self.cfg, self.variant, self.device = cfg, variant, torch.device(device)
+        self.final_cfg = final_stage_config(cfg)
         self.out_dir = Path(out_dir)
         self.export_dir = Path(export_dir) if export_dir is not None else Path("policies") / variant
         self.shared_dir = Path(shared_dir) if shared_dir is not None else self.out_dir.parent / "shared"
@@ -161,6 +174,7 @@ class Pipeline:
         self._pool = None
         self._final_pool = None
         self._eval_plan = None
+        self._final_eval_plan = None
 
     # ------------------------------------------------------------------------------------------------------------------
     def shared(self, name: str) -> Path:
@@ -214,26 +228,37 @@ class Pipeline:
 
     def final_pool(self):
         """The final stage's pool: ``train.final_radius_range_m`` in place of the scene's radius range, and
-        ``train.final_rows`` (the same pool as stages 1-2 when the range is None and the rows are off).
+        ``train.final_rows``, endpoints at the final stage's clearance (the same pool as stages 1-2 when the
+        range is None, the rows are off and the clearance is the arena's).
         """
         rng, rows = self.cfg.train.final_radius_range_m, self.cfg.train.final_rows
-        if rng is None and not rows.active:
+        if rng is None and not rows.active and self.final_cfg is self.cfg:
             return self.pool()
         if self._final_pool is None:
-            import dataclasses
-
-            scene = self.cfg.scene if rng is None else dataclasses.replace(self.cfg.scene, radius_range_m=rng)
-            self._final_pool = self._make_pool(dataclasses.replace(self.cfg, scene=scene), rows=rows)
+            base = self.final_cfg
+            scene = base.scene if rng is None else dataclasses.replace(base.scene, radius_range_m=rng)
+            self._final_pool = self._make_pool(dataclasses.replace(base, scene=scene), rows=rows)
         return self._final_pool
 
     def eval_plan(self):
-        """The periodic evaluation's flights: the ``training`` protocol on layouts of their own seed."""
+        """Stage 1's periodic evaluation flights: ``train.eval_protocol`` on layouts of their own seed."""
         if self._eval_plan is None:
-            from ..evaluate.protocol import build_plan, make_protocol
-
-            spec = make_protocol(self.cfg.train.eval_protocol, seed=self.cfg.seed + self.cfg.train.eval_seed)
-            self._eval_plan = build_plan(spec, self.cfg, workers=1)
+            self._eval_plan = self._build_eval_plan(self.cfg)
         return self._eval_plan
+
+    def final_eval_plan(self):
+        """The final stage's periodic evaluation flights: stage 1's, at the final stage's endpoint clearance."""
+        if self.final_cfg is self.cfg:
+            return self.eval_plan()
+        if self._final_eval_plan is None:
+            self._final_eval_plan = self._build_eval_plan(self.final_cfg)
+        return self._final_eval_plan
+
+    def _build_eval_plan(self, cfg: Config):
+        from ..evaluate.protocol import build_plan, make_protocol
+
+        spec = make_protocol(cfg.train.eval_protocol, seed=cfg.seed + cfg.train.eval_seed)
+        return build_plan(spec, cfg, workers=1)
 
     # ------------------------------------------------------------------------------------------------------------------
     def run(self, from_stage: str | None = None) -> dict[str, Any]:
@@ -267,11 +292,12 @@ class Pipeline:
 
     def _ppo(self, stage_cfg, encoder: FrozenEncoder, folder: Path, label: str, pool,
              curve_path: Path | None = None, memory_swap: float = 0.0,
-             memory_hold: float = 0.0) -> dict[str, Any]:
+             memory_hold: float = 0.0, final: bool = False) -> dict[str, Any]:
         from .ppo import PPOTrainer
 
-        trainer = PPOTrainer(self.cfg, stage_cfg, pool, encoder, folder, device=self.device,
-                             seed=self.cfg.seed, eval_plan=self.eval_plan, curve_path=curve_path,
+        cfg, plan = (self.final_cfg, self.final_eval_plan) if final else (self.cfg, self.eval_plan)
+        trainer = PPOTrainer(cfg, stage_cfg, pool, encoder, folder, device=self.device,
+                             seed=self.cfg.seed, eval_plan=plan, curve_path=curve_path,
                              memory_swap=memory_swap, memory_hold=memory_hold)
         if trainer.iteration:
             self.log(f"{label}: resuming from iteration {trainer.iteration}")
@@ -424,7 +450,8 @@ class Pipeline:
                                      device=self.device)
         summary = self._ppo(self.cfg.train.final, encoder, folder, f"stage 4/6 final policy ({self.variant})",
                             self.final_pool(), curve_path=self.out_dir / "curve.csv",  # kept current meanwhile
-                            memory_swap=self.cfg.train.memory_swap, memory_hold=self.cfg.train.memory_hold)
+                            memory_swap=self.cfg.train.memory_swap, memory_hold=self.cfg.train.memory_hold,
+                            final=True)
         actor = summary.pop("actor")
 
         def save() -> dict[str, Any]:
@@ -470,7 +497,7 @@ class Pipeline:
                 atomic_write_text(progress_file, json.dumps(
                     {"key": flights_key, "failures": {gain_label(g): f for g, f in flown.items()}}, indent=2) + "\n")
 
-            result = calibrate(encoder, actor, self.cfg, device=self.device, done=flown, on_gain=on_gain,
+            result = calibrate(encoder, actor, self.final_cfg, device=self.device, done=flown, on_gain=on_gain,
                                progress=lambda _, k: bar.advance(task, k), log=self.log)
         self.log(f"calibrate: memory gain {result['gain']:g}" + (f" ({result['reason']})" if "reason" in result
                                                                  else ""))
