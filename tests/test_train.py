@@ -587,6 +587,9 @@ def test_stage_2_can_fly_the_final_pool(rt, tmp_path, monkeypatch):
     assert {k for k in a if a[k] != b[k]} == {"dataset", "vae-ca", "vae-raw", "lstm-ca", "lstm-raw"}
     assert stage_keys(tiny_cfg("train.final_rows.fraction=0.5", "train.coverage.pool=final"))["dataset"] != b["dataset"]
     assert stage_keys(tiny_cfg("train.final_rows.fraction=0.5"))["dataset"] == a["dataset"]
+    clear = "train.final_endpoint_clearance_m=0.75"  # moves the final pool's endpoints, so a final-pool dataset
+    assert stage_keys(tiny_cfg(rows, "train.coverage.pool=final", clear))["dataset"] != b["dataset"]
+    assert stage_keys(tiny_cfg(rows, clear)) == a
     goal = "train.final_rows.goal_fraction"  # added later: its default leaves every key, a value moves the pool's
     assert stage_keys(tiny_cfg(rows, "train.coverage.pool=final", f"{goal}=0.0")) == b
     assert stage_keys(tiny_cfg(rows, "train.coverage.pool=final", f"{goal}=0.8"))["dataset"] != b["dataset"]

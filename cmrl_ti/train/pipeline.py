@@ -98,6 +98,8 @@ def stage_keys(cfg: Config) -> dict[str, str]:
     pool = ()  # stage 2 in the final stage's pool depends on that pool's settings too
     if cfg.train.coverage.pool == "final":
         pool = (d["train"]["final_radius_range_m"], d["train"]["final_rows"])
+        if "final_endpoint_clearance_m" in d["train"]:  # set: the final pool's endpoints move too
+            pool += (d["train"]["final_endpoint_clearance_m"],)
     dataset = _hash("dataset", initial, d["train"]["collect_episodes"], d["train"]["collect_envs"],
                     d["represent"]["ca"], d["train"]["coverage"], *pool)
     keys = {"initial": f"initial-{initial}", "dataset": f"dataset-{dataset}"}
