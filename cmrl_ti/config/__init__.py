@@ -89,6 +89,16 @@ class Config:
         """Time limit in control steps."""
         return round(self.episode.max_episode_s * self.dynamics.control_hz)
 
+    def final_stage(self) -> Config:
+        """The configuration that training stages 4-5 fly (the final stage's pool and episodes, its periodic
+        evaluation, the calibrate flights): ``train.final_endpoint_clearance_m``, when set, in place of
+        ``arena.endpoint_clearance_m``. Stages 1-3 and every test flight keep the arena's clearance.
+        """
+        clearance = self.train.final_endpoint_clearance_m
+        if clearance is None or clearance == self.arena.endpoint_clearance_m:
+            return self
+        return dataclasses.replace(self, arena=dataclasses.replace(self.arena, endpoint_clearance_m=clearance))
+
     def with_profile(self, name: str) -> Config:
         """This configuration with the camera replaced by the named profile."""
         return dataclasses.replace(self, camera=camera_profile(name))

@@ -183,7 +183,6 @@ def calibrate_policy(policy_dir, out_dir, cfg: Config, *, device: torch.device |
     from ..agent.manifest import check_camera, read_manifest
     from ..progress import progress_bar
     from .export import export_policy, git_revision
-    from .pipeline import final_stage_config
 
     policy_dir, out_dir = Path(policy_dir), Path(out_dir)
     manifest = read_manifest(policy_dir)
@@ -200,7 +199,7 @@ def calibrate_policy(policy_dir, out_dir, cfg: Config, *, device: torch.device |
     with progress_bar(progress) as bar:
         n = flights_per_gain(cfg.train.calibrate) * len(gains_to_fly(encoder, cfg.train.calibrate))
         task = bar.add_task(f"calibrate {policy_dir}", total=n, info="")
-        result = calibrate(encoder, actor, final_stage_config(cfg), device=device,
+        result = calibrate(encoder, actor, cfg.final_stage(), device=device,
                            progress=lambda _, k: bar.advance(task, k), log=log)
     actor, record = applied_calibration(encoder, actor.cpu(), result)
     stage_wall_s = {**manifest.get("stage_wall_s", {}), "calibrate": result["wall_s"]}

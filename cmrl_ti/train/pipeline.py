@@ -78,17 +78,6 @@ def _hashed_settings(cfg: Config) -> dict[str, Any]:
     return d
 
 
-def final_stage_config(cfg: Config) -> Config:
-    """The configuration that stages 4-5 fly (the final stage's pool and episodes, its periodic evaluation, the
-    calibrate flights): ``cfg`` with ``train.final_endpoint_clearance_m``, when set, in place of
-    ``arena.endpoint_clearance_m``. Stages 1-3 and every test flight keep the arena's clearance.
-    """
-    clearance = cfg.train.final_endpoint_clearance_m
-    if clearance is None or clearance == cfg.arena.endpoint_clearance_m:
-        return cfg
-    return dataclasses.replace(cfg, arena=dataclasses.replace(cfg.arena, endpoint_clearance_m=clearance))
-
-
 def stage_keys(cfg: Config) -> dict[str, str]:
     """Folder names of the shared artifacts: stage name + a hash of what the stage depends on."""
     d = _hashed_settings(cfg)
@@ -165,7 +154,7 @@ class Pipeline:
             raise ValueError("under torchrun, join the job with cmrl_ti.train.distributed.setup(device) before "
                              "building a Pipeline (cmrl train does)")
         self.cfg, self.variant, self.device = cfg, variant, torch.device(device)
-        self.final_cfg = final_stage_config(cfg)
+        self.final_cfg = cfg.final_stage()
         self.out_dir = Path(out_dir)
         self.export_dir = Path(export_dir) if export_dir is not None else Path("policies") / variant
         self.shared_dir = Path(shared_dir) if shared_dir is not None else self.out_dir.parent / "shared"
