@@ -220,8 +220,9 @@ class TrainConfig:
     """Stages 4-5 only (the final stage's pool and episodes, its periodic evaluation, the calibrate flights):
     clearance from every cylinder surface to the starts and goals, in place of ``arena.endpoint_clearance_m``
     (1.5 m, which the test presets keep); None: the arena's. With 0.75 a nominal pole next to a training goal
-    fills up to twice the view it does at 1.5 m. Not yet a default: measured in ``docs/experiments.md`` (E39,
-    E40) as ``--set arena.endpoint_clearance_m=0.75`` on runs with a given encoder, where it is the same."""
+    fills up to twice the view it does at 1.5 m. Off by default: ``docs/experiments.md`` (E39, E40) measured
+    0.75 as a trade. It rescues CMRL's worst PPO seeds at extra-large but costs every run at ultra-small and
+    CaRL at both scales (measured as ``--set arena.endpoint_clearance_m=0.75`` with a given encoder, the same)."""
     eval_seed: int = 10_000
     """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
     memory_features: str = "latent_past"
