@@ -522,6 +522,7 @@ def test_final_endpoint_clearance_reaches_stages_4_5_only(rt, tmp_path, monkeypa
     import numpy as np
 
     import cmrl_ti.train.ppo as ppo_module
+    from cmrl_ti.sim.endpoints import surface_gap_m
     from cmrl_ti.train.pipeline import Pipeline, stage_keys
 
     base = ["scene.pool_size=8", "train.final_rows.fraction=0"]
@@ -534,8 +535,7 @@ def test_final_endpoint_clearance_reaches_stages_4_5_only(rt, tmp_path, monkeypa
     assert pipe.pool().scenes == Pipeline(plain, "cmrl", tmp_path / "p", device=rt.torch_device).pool().scenes
     final = pipe.final_pool().scenes
     assert final == Pipeline(whole, "cmrl", tmp_path / "w", device=rt.torch_device).final_pool().scenes
-    gaps = [(np.hypot(*(s.cylinders_m[:, :2] - np.asarray(p)[:2]).T) - s.cylinders_m[:, 2]).min()
-            for s in final for p in (s.start_m, s.goal_m)]
+    gaps = [surface_gap_m(np.array([s.start_m, s.goal_m]), np.asarray(s.cylinders_m)).min() for s in final]
     assert min(gaps) >= 0.5 and min(gaps) < 1.5  # closer than the arena allows, as far as the knob allows
 
     monkeypatch.setattr(Pipeline, "_build_eval_plan", lambda self, cfg: ("plan", cfg.arena.endpoint_clearance_m))
