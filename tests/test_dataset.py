@@ -145,3 +145,39 @@ def test_wall_endpoints_lie_in_the_band_on_one_side(rt):
     assert moved.float().mean() > 0.5
     assert (start[moved, 0].abs() <= 9.3).all() and (torch.sign(start[moved, 0]) == torch.sign(goal[moved, 0])).all()
     assert {1.0, -1.0} == set(torch.sign(start[moved, 0]).tolist())
+
+
+def test_stalled_starts_face_a_cylinder_with_the_goal_behind_it(rt):
+    """scene.stall_start: the start sits at rest 1-2.5 m in front of a cylinder whose far side is 2.5-8 m from
+    the goal, on the goal's line, facing it; every start keeps 1 m from every cylinder; share 0 never stalls."""
+    import dataclasses
+
+    import torch
+
+    from cmrl_ti.config import Config, SceneConfig, StallStartConfig
+    from cmrl_ti.sim.endpoints import surface_gap_m_torch
+    from cmrl_ti.sim.scene import generate_pool
+    from cmrl_ti.sim.scene_batch import pack_scenes
+    from cmrl_ti.sim.world import World
+
+    cfg = Config(num_envs=256, scene=SceneConfig(stall_start=StallStartConfig(fraction=1.0)))
+    world = World(cfg, pack_scenes(generate_pool(cfg, 4, 0)))
+    world.reset()
+    start, goal = world.start_w, world.goal_w
+    stalled = start[:, 1] > cfg.arena.start_max_m[1]           # outside the start area: a stalled start
+    assert stalled.float().mean() > 0.9
+    cyl = world.scenes.cylinders_m[world.env_scene.long()]
+    valid = torch.arange(cyl.shape[1])[None] < world.scenes.counts[world.env_scene.long(), None]
+    gap = surface_gap_m_torch(start[:, None], cyl, valid)[:, 0]  # (N, K)
+    assert (gap.min(-1).values >= 1.0 - 1e-3).all()
+    t = torch.linspace(0, 1, 101)
+    line = start[:, None, :2] + t[None, :, None] * (goal - start)[:, None, :2]
+    blocked = surface_gap_m_torch(line, cyl, valid).amin(dim=(1, 2)) < 0
+    assert blocked[stalled].all()
+    to_goal = goal - start
+    assert torch.allclose(world.yaw_rad, torch.atan2(to_goal[:, 1], to_goal[:, 0]))
+    assert (world.vel_w == 0).all()
+
+    plain = World(dataclasses.replace(cfg, scene=SceneConfig()), world.scenes)
+    plain.reset()
+    assert (plain.start_w[:, 1] <= cfg.arena.start_max_m[1]).all()

@@ -559,6 +559,22 @@ def test_final_endpoint_clearance_reaches_stages_4_5_only(rt, tmp_path, monkeypa
         load_config(None, ["train.final_endpoint_clearance_m=-0.1"])
 
 
+def test_final_stall_start_reaches_the_final_stage_only(rt, tmp_path):
+    """train.final_stall_start sets scene.stall_start.fraction for stages 4-5; stage keys stay those of the
+    run without it, so the shared stages 1-3 are reused."""
+    from cmrl_ti.train.pipeline import Pipeline, stage_keys
+
+    base = ["scene.pool_size=8"]
+    knob = load_config(None, [*base, "train.final_stall_start=0.25"])
+    pipe = Pipeline(knob, "cmrl", tmp_path / "run", device=rt.torch_device, progress=False)
+    assert pipe.cfg.scene.stall_start.fraction == 0.0 and pipe.final_cfg.scene.stall_start.fraction == 0.25
+    assert stage_keys(knob) == stage_keys(load_config(None, base))
+    assert Pipeline(load_config(None, base), "cmrl", tmp_path / "p", device=rt.torch_device).final_cfg.scene \
+        .stall_start.fraction == 0.0
+    with pytest.raises(ValueError, match="final_stall_start"):
+        load_config(None, ["train.final_stall_start=1.5"])
+
+
 def test_stage_1_below_its_stop_success_warns(rt, tmp_path):
     """Two iterations cannot reach the stop success: the stage says so in the log and in its stage.json."""
     from cmrl_ti.train.pipeline import Pipeline

@@ -32,6 +32,7 @@ from .sim import (
     RewardConfig,
     SceneConfig,
     ScenePreset,
+    StallStartConfig,
     camera_profile,
     scene_preset,
 )
@@ -42,8 +43,8 @@ __all__ = ["CAMERA_PROFILES", "MAX_BATCH_PIXELS", "MAX_ENVS", "MAX_IMAGE_SIDE_PX
            "AirframeConfig", "ArenaConfig", "CalibrateConfig", "CameraConfig", "CollisionAwareConfig", "Config",
            "ConfigError", "CoverageConfig", "DeployConfig", "DepthNoiseConfig", "DynamicsConfig", "EpisodeConfig",
            "FitConfig", "MemoryConfig", "PPOConfig", "PoleRowConfig", "PolicyStageConfig", "RepresentConfig",
-           "RewardConfig", "SceneConfig", "ScenePreset", "TrainConfig", "VAEConfig", "camera_profile", "check",
-           "scene_preset"]
+           "RewardConfig", "SceneConfig", "ScenePreset", "StallStartConfig", "TrainConfig", "VAEConfig",
+           "camera_profile", "check", "scene_preset"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -92,12 +93,19 @@ class Config:
     def final_stage(self) -> Config:
         """The configuration that training stages 4-5 fly (the final stage's pool and episodes, its periodic
         evaluation, the calibrate flights): ``train.final_endpoint_clearance_m``, when set, in place of
-        ``arena.endpoint_clearance_m``. Stages 1-3 and every test flight keep the arena's clearance.
+        ``arena.endpoint_clearance_m``, and ``train.final_stall_start`` as the share of stalled starts
+        (``scene.stall_start.fraction``). Stages 1-3 and every test flight keep the arena's clearance and the
+        scene's stall share.
         """
+        cfg = self
         clearance = self.train.final_endpoint_clearance_m
-        if clearance is None or clearance == self.arena.endpoint_clearance_m:
-            return self
-        return dataclasses.replace(self, arena=dataclasses.replace(self.arena, endpoint_clearance_m=clearance))
+        if clearance is not None and clearance != self.arena.endpoint_clearance_m:
+            cfg = dataclasses.replace(cfg, arena=dataclasses.replace(cfg.arena, endpoint_clearance_m=clearance))
+        stall = self.train.final_stall_start
+        if stall is not None and stall != self.scene.stall_start.fraction:
+            cfg = dataclasses.replace(cfg, scene=dataclasses.replace(
+                cfg.scene, stall_start=dataclasses.replace(cfg.scene.stall_start, fraction=stall)))
+        return cfg
 
     def with_profile(self, name: str) -> Config:
         """This configuration with the camera replaced by the named profile."""

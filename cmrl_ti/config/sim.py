@@ -116,6 +116,32 @@ class ArenaConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class StallStartConfig:
+    """Episodes that start stalled: at rest in front of a cylinder, with the goal on the line behind it.
+
+    A share of the random-endpoint episodes (``scene.randomize_endpoints``) keeps its drawn goal but starts
+    ``standoff_range_m`` from the surface of a cylinder whose surface is ``goal_range_m`` from that goal, on
+    the far side of it, facing it (and the goal). The start keeps the lower standoff from every cylinder and
+    one metre from the walls; an episode with no such cylinder among its candidates keeps its ordinary start.
+    Evaluation flights give their endpoints and never stall. Fraction 0 (the default) changes nothing;
+    ``train.final_stall_start`` sets it for the final stage (E45 in ``docs/experiments.md``).
+    """
+
+    fraction: float = 0.0
+    """Share of the random-endpoint episodes that start stalled."""
+    standoff_range_m: tuple[float, float] = (1.0, 2.5)
+    """Distance from the start to the chosen cylinder's surface, uniform in this range."""
+    goal_range_m: tuple[float, float] = (2.5, 8.0)
+    """Allowed distance from the goal to the chosen cylinder's surface."""
+
+    def __post_init__(self) -> None:
+        check(0 <= self.fraction <= 1, "fraction", f"must be in [0, 1], got {self.fraction}")
+        for name in ("standoff_range_m", "goal_range_m"):
+            lo, hi = getattr(self, name)
+            check(0 < lo <= hi, name, f"need 0 < low <= high, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True, kw_only=True)
 class SceneConfig:
     """Which garage family to generate and how."""
 
@@ -136,6 +162,8 @@ class SceneConfig:
     randomize_endpoints: bool = True
     """Draw a fresh start and goal (clear of cylinders) at every reset; ``False`` flies each scene's own start
     and goal, as evaluation does (the path-excess metric needs the stored shortest path)."""
+    stall_start: StallStartConfig = field(default_factory=StallStartConfig)
+    """Episodes that start at rest in front of a cylinder with the goal behind it (off by default)."""
 
     def __post_init__(self) -> None:
         check(self.preset in SCENE_PRESETS, "preset",

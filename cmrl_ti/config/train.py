@@ -223,6 +223,11 @@ class TrainConfig:
     fills up to twice the view it does at 1.5 m. Off by default: ``docs/experiments.md`` (E39, E40) measured
     0.75 as a trade. It rescues CMRL's worst PPO seeds at extra-large but costs every run at ultra-small and
     CaRL at both scales (measured as ``--set arena.endpoint_clearance_m=0.75`` with a given encoder, the same)."""
+    final_stall_start: float | None = None
+    """Stages 4-5 only: the share of the final stage's episodes that start stalled, at rest in front of a
+    cylinder with the goal behind it (``scene.stall_start``, whose ranges apply); None: the scene's share
+    (0). A state the ordinary starts almost never visit and where extra-large flights hover (E45 in
+    ``docs/experiments.md``)."""
     eval_seed: int = 10_000
     """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
     memory_features: str = "latent_past"
@@ -261,6 +266,8 @@ class TrainConfig:
         check(self.collect_envs >= 1, "collect_envs", "must be >= 1")
         check(self.final_endpoint_clearance_m is None or self.final_endpoint_clearance_m >= 0,
               "final_endpoint_clearance_m", f"must be >= 0 or null, got {self.final_endpoint_clearance_m}")
+        check(self.final_stall_start is None or 0 <= self.final_stall_start <= 1, "final_stall_start",
+              f"must be in [0, 1] or null, got {self.final_stall_start}")
         if self.final_radius_range_m is not None:
             lo, hi = self.final_radius_range_m
             check(0 < lo <= hi, "final_radius_range_m", f"need 0 < low <= high, got {self.final_radius_range_m}")

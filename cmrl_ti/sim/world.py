@@ -113,7 +113,48 @@ class World:
         self.lag_s[env_ids] = lo + (hi - lo) * u
 
     def _sample_endpoints(self, scene_ids: torch.Tensor, candidates: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.sample_endpoints(scene_ids, candidates)
+        start, goal = self.sample_endpoints(scene_ids, candidates)
+        if self.cfg.scene.stall_start.fraction > 0:
+            stall = torch.rand((len(scene_ids),), generator=self.generator, device=self.device)
+            ids = torch.nonzero(stall < self.cfg.scene.stall_start.fraction).squeeze(1)
+            if ids.numel():
+                start[ids] = self.stalled_starts(scene_ids[ids], goal[ids], start[ids])
+        return start, goal
+
+    def stalled_starts(self, scene_ids: torch.Tensor, goal_m: torch.Tensor, fallback_m: torch.Tensor,
+                       candidates: int = 32) -> torch.Tensor:
+        """Starts at a standoff in front of a cylinder, on the far side of it from the goal
+        (``scene.stall_start``): the first of ``candidates`` random cylinders per environment whose surface
+        lies ``goal_range_m`` from the goal and whose start point keeps the lower standoff from every cylinder
+        and one metre from the walls; ``fallback_m`` where none does.
+
+        Shapes: scene_ids (M,), goal_m (M, 3), fallback_m (M, 3) -> (M, 3), m.
+        """
+        st = self.cfg.scene.stall_start
+        m = len(scene_ids)
+        cyl = self.scenes.cylinders_m[scene_ids]                                   # (M, K, 3)
+        counts = self.scenes.counts[scene_ids].to(torch.long)                      # (M,)
+        if cyl.shape[1] == 0 or m == 0:
+            return fallback_m
+        valid = torch.arange(cyl.shape[1], device=self.device)[None] < counts[:, None]
+        u = torch.rand((m, candidates, 2), generator=self.generator, device=self.device)
+        pick = (u[..., 0] * counts[:, None]).to(torch.long).clamp(max=cyl.shape[1] - 1)   # (M, C)
+        c = torch.gather(cyl, 1, pick[..., None].expand(-1, -1, 3))                # (M, C, 3)
+        away = c[..., :2] - goal_m[:, None, :2]                                    # goal -> cylinder centre
+        centre_m = away.norm(dim=-1).clamp_min(1e-6)
+        goal_gap_m = centre_m - c[..., 2]
+        lo, hi = st.standoff_range_m
+        standoff_m = lo + (hi - lo) * u[..., 1]
+        xy = c[..., :2] + away / centre_m[..., None] * (c[..., 2] + standoff_m)[..., None]
+        pts = torch.cat([xy, fallback_m[:, None, 2:].expand(-1, candidates, -1)], dim=-1)   # (M, C, 3)
+        room_lo = torch.tensor(self.cfg.arena.room_min_m[:2], device=self.device) + 1.0
+        room_hi = torch.tensor(self.cfg.arena.room_max_m[:2], device=self.device) - 1.0
+        ok = ((counts[:, None] > 0) & (goal_gap_m >= st.goal_range_m[0]) & (goal_gap_m <= st.goal_range_m[1])
+              & (xy >= room_lo).all(-1) & (xy <= room_hi).all(-1)
+              & (surface_gap_m_torch(pts, cyl, valid).min(-1).values >= lo - 1e-4))
+        first = torch.argmax(ok.to(torch.int8), dim=1)
+        chosen = pts[torch.arange(m, device=self.device), first]
+        return torch.where(ok.any(1, keepdim=True), chosen, fallback_m)
 
     def sample_endpoints(self, scene_ids: torch.Tensor, candidates: int = 16,
                          x_band_m: tuple[float, float] | None = None) -> tuple[torch.Tensor, torch.Tensor]:

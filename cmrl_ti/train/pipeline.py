@@ -56,7 +56,9 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("train", "memory_swap"): 0.0, ("train", "memory_hold"): 0.0, ("reward", "approach_decel_mps2"): 0.0,
     ("reward", "approach_speed_mps"): 1.0, ("reward", "lambda_approach"): -0.01,
     ("train", "coverage", "pool"): "stage", ("train", "final_rows", "goal_fraction"): 0.0,
-    ("train", "final_rows", "goal_margin_m"): 3.0, ("train", "final_endpoint_clearance_m"): None}
+    ("train", "final_rows", "goal_margin_m"): 3.0, ("train", "final_endpoint_clearance_m"): None,
+    ("train", "final_stall_start"): None,
+    ("scene", "stall_start"): {"fraction": 0.0, "standoff_range_m": [1.0, 2.5], "goal_range_m": [2.5, 8.0]}}
 """Settings added after run folders existed -> the behaviour before they did: they enter the hashes only when
 set away from that value, so that a new option leaves every existing run folder and shared artifact resumable
 by the same command (and a changed default gets new folders, never an old run's)."""
