@@ -226,8 +226,9 @@ class TrainConfig:
     final_stall_start: float | None = None
     """Stages 4-5 only: the share of the final stage's episodes that start stalled, at rest in front of a
     cylinder with the goal behind it (``scene.stall_start``, whose ranges apply); None: the scene's share
-    (0). A state the ordinary starts almost never visit and where extra-large flights hover (E45 in
-    ``docs/experiments.md``)."""
+    (0): a state the ordinary starts almost never visit and where extra-large flights hover. Off by default:
+    with 0.25, ``docs/experiments.md`` (E45) measured CMRL 49 -> 656 extra-large and 270 -> 921 ultra-small
+    failures (CaRL 14 -> 148, 423 -> 334) on the shipped seed."""
     eval_seed: int = 10_000
     """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
     memory_features: str = "latent_past"
