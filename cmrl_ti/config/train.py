@@ -225,8 +225,8 @@ class TrainConfig:
     CaRL at both scales (measured as ``--set arena.endpoint_clearance_m=0.75`` with a given encoder, the same)."""
     final_stall_start: float | None = None
     """Stages 4-5 only: the share of the final stage's episodes that start stalled, at rest in front of a
-    cylinder with the goal behind it (``scene.stall_start``, whose ranges apply); None: the scene's share
-    (0): a state the ordinary starts almost never visit and where extra-large flights hover. Off by default:
+    cylinder with the goal behind it (``scene.stall_start``, whose ranges apply), a state the ordinary starts
+    almost never visit and where extra-large flights hover; None keeps the scene's share (0). Off by default:
     with 0.25, ``docs/experiments.md`` (E45) measured CMRL 49 -> 656 extra-large and 270 -> 921 ultra-small
     failures (CaRL 14 -> 148, 423 -> 334) on the shipped seed; with 0.1, CMRL 288 and 127 (a trade)."""
     eval_seed: int = 10_000
