@@ -227,8 +227,7 @@ class TrainConfig:
     """Stages 4-5 only: the share of the final stage's episodes that start stalled, at rest in front of a
     cylinder with the goal behind it (``scene.stall_start``, whose ranges apply), a state the ordinary starts
     almost never visit and where extra-large flights hover; None keeps the scene's share (0). Off by default:
-    with 0.25, ``docs/experiments.md`` (E45) measured CMRL 49 -> 656 extra-large and 270 -> 921 ultra-small
-    failures (CaRL 14 -> 148, 423 -> 334) on the shipped seed; with 0.1, CMRL 288 and 127 (a trade)."""
+    at 0.25 and 0.1 it cost both variants at extra-large (E45-E47 in ``docs/experiments.md``)."""
     eval_seed: int = 10_000
     """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
     memory_features: str = "latent_past"
