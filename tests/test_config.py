@@ -60,6 +60,7 @@ def test_overrides_and_profile_precedence(tmp_path):
     (["num_envs=0"], "num_envs"),
     (["camera.sampling=bilinear"], "camera.sampling"),
     (["train.memory_swap=0.6", "train.memory_hold=0.5"], "train.memory_hold"),
+    (["train.memory_gain_range=[0.5, 0.2]"], "train.memory_gain_range"),
 ])
 def test_bad_values_fail_naming_the_key(overrides, key):
     with pytest.raises(ConfigError) as exc:

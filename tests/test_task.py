@@ -269,6 +269,38 @@ def test_memory_hold_gives_the_batch_mean_memory_and_leaves_the_swaps_drawn_as_b
         MemorySwap(Rows(), 0.5, hold=0.5)
 
 
+def test_memory_gain_holds_per_episode_and_redraws_at_reset():
+    """MemorySwap's gain range: each row's memory columns are ``mean + g (m - mean)`` with one ``g`` per episode,
+    drawn in the range, kept across steps and redrawn only where an episode restarts."""
+    from cmrl_ti.task.vec_env import MemorySwap
+
+    class Rows:  # features[i] = [i, 1000 + i, 2000 + 2 i]: columns 1-2 play the memory
+        feature_dim, memory_columns = 3, slice(1, 3)
+
+        def __call__(self, depth_m, reset):
+            i = torch.arange(depth_m.shape[0], dtype=torch.float32)[:, None]
+            return torch.cat([i, 1000 + i, 2000 + 2 * i], dim=1)
+
+    n, depth = 1000, torch.zeros(1000, 2, 2)
+    own = Rows()(depth, None)
+    mean = own[:, 1:].mean(dim=0)
+    torch.manual_seed(0)
+    swap = MemorySwap(Rows(), 0.0, gain_range=(0.25, 0.75))
+    first = swap(depth, torch.ones(n, dtype=torch.bool))
+    assert torch.equal(first[:, 0], own[:, 0])  # the current-frame column is untouched
+    gain = (first[:, 1:] - mean) / (own[:, 1:] - mean)
+    assert torch.allclose(gain[:, 0], gain[:, 1], atol=1e-4)  # one gain for the whole memory of a row
+    assert float(gain.min()) >= 0.25 - 1e-4 and float(gain.max()) <= 0.75 + 1e-4
+    assert float(gain[:, 0].std()) > 0.1  # drawn, not one constant
+    restart = torch.zeros(n, dtype=torch.bool)
+    restart[:10] = True
+    second = swap(depth, restart)
+    assert torch.equal(second[10:], first[10:])  # kept through the episode
+    assert not torch.equal(second[:10], first[:10])  # redrawn where it restarted
+    with pytest.raises(ValueError, match="gain range"):
+        MemorySwap(Rows(), 0.0, gain_range=(0.5, 1.5))
+
+
 def test_encoder_memory_columns_follow_the_readout():
     from cmrl_ti.represent.encoder import FrozenEncoder
 

@@ -248,6 +248,11 @@ class TrainConfig:
     (:class:`~cmrl_ti.task.vec_env.MemorySwap`), i.e. no memory; ``memory_swap + memory_hold`` < 1. Off by
     default: with 0.15 or 0.3 beside the swaps, CMRL flies ultra-small 0.94, extra-large and mixed 0.97 against
     0.97 / 1.00 / 1.00 without (``docs/experiments.md``, E27). Ignored without an LSTM."""
+    memory_gain_range: tuple[float, float] | None = None
+    """Final stage only: each episode hears its LSTM features at a gain drawn from ``[low, high]`` (``0 <= low
+    <= high <= 1``) around the batch's mean (:class:`~cmrl_ti.task.vec_env.MemorySwap`), the attenuation the
+    calibrate stage later folds into the exported actor, so that the calibrated gain is one the actor was
+    trained at. None (default): gain 1. Measured in ``docs/experiments.md`` (E48). Ignored without an LSTM."""
     calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
     """The calibrate stage: the memory gain folded into the exported actor (memory variants only)."""
     eval_protocol: str = "validation"
@@ -262,6 +267,12 @@ class TrainConfig:
         check(0.0 <= self.memory_swap < 1.0, "memory_swap", f"must be in [0, 1), got {self.memory_swap}")
         check(0.0 <= self.memory_hold and self.memory_swap + self.memory_hold < 1.0, "memory_hold",
               f"must be >= 0 with memory_swap + memory_hold < 1, got {self.memory_hold}")
+        if self.memory_gain_range is not None:
+            check(len(self.memory_gain_range) == 2, "memory_gain_range",
+                  f"needs [low, high], got {self.memory_gain_range}")
+            lo, hi = self.memory_gain_range
+            check(0.0 <= lo <= hi <= 1.0, "memory_gain_range",
+                  f"need 0 <= low <= high <= 1, got {self.memory_gain_range}")
         check(self.collect_episodes >= 2, "collect_episodes", "must be >= 2 (one is held out)")
         check(self.collect_envs >= 1, "collect_envs", "must be >= 1")
         check(self.final_endpoint_clearance_m is None or self.final_endpoint_clearance_m >= 0,

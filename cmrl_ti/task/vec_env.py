@@ -71,24 +71,67 @@ class MemorySwap:
     generator, which the PPO checkpoint saves, so a resumed run draws on (``hold = 0`` draws exactly as before
     it existed). Evaluation never uses it.
 
+    With ``gain_range = (lo, hi)``, each episode also hears its memory at a gain drawn uniformly from that
+    range when it starts, around the batch's mean, ``z~ -> mean + g (z~ - mean)``: the attenuation that the
+    calibrate stage applies to the exported actor (:func:`~cmrl_ti.train.calibrate.scale_memory_input`), here
+    met in training so that a calibrated gain is one the actor has flown with. The gains live with the object (a
+    resumed run draws fresh ones for the episodes under way).
+
     Args:
         features: The encoder; needs ``memory_columns`` (``None``: nothing is changed).
         p: Swap probability per environment and step.
         hold: Probability per environment and step of the held (mean) memory; ``p + hold`` in [0, 1).
+        gain_range: ``(lo, hi)`` with ``0 <= lo <= hi <= 1``, the per-episode memory gain; ``None``: gain 1.
     """
 
-    def __init__(self, features, p: float, hold: float = 0.0) -> None:
+    def __init__(self, features, p: float, hold: float = 0.0,
+                 gain_range: tuple[float, float] | None = None) -> None:
         if not (0.0 <= p and 0.0 <= hold and p + hold < 1.0):
             raise ValueError(f"memory swap and hold probabilities must be >= 0 with a sum in [0, 1), got {p}, {hold}")
+        if gain_range is not None and not (len(gain_range) == 2 and 0.0 <= gain_range[0] <= gain_range[1] <= 1.0):
+            raise ValueError(f"memory gain range must be [low, high] with 0 <= low <= high <= 1, got {gain_range}")
         self.features, self.p, self.hold = features, float(p), float(hold)
+        self.gain_range = None if gain_range is None else (float(gain_range[0]), float(gain_range[1]))
+        self.gain: torch.Tensor | None = None
+        """(N,) memory gain of each environment's current episode (with ``gain_range``)."""
         self.feature_dim = features.feature_dim
         self.columns = getattr(features, "memory_columns", None)
 
+    def _gains(self, reset: torch.Tensor, n: int, device: torch.device) -> torch.Tensor:
+        """(N,) gains, redrawn for the environments whose episode starts (``reset``) and on first use."""
+        lo, hi = self.gain_range
+        if self.gain is None or len(self.gain) != n:
+            self.gain = torch.empty(n, device=device)
+            fresh = torch.ones(n, dtype=torch.bool, device=device)
+        else:
+            fresh = reset.to(device=device, dtype=torch.bool).reshape(n)
+        k = int(fresh.sum())
+        if k:
+            self.gain[fresh] = lo + (hi - lo) * torch.rand(k, device=device)
+        return self.gain
+
     def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
-        """The encoder's (N, F) features, memory columns swapped in about ``p * N`` rows, held in ``hold * N``."""
+        """The encoder's (N, F) features, memory columns swapped in about ``p * N`` rows, held in ``hold * N``,
+        then heard at each episode's gain (with ``gain_range``).
+        """
         feats = self.features(depth_m, reset)
         n = feats.shape[0]
-        if self.columns is None or self.p + self.hold == 0.0 or n < 2:
+        if self.columns is None or n < 2:
+            return feats
+        feats = self._swap(feats)
+        if self.gain_range is None:
+            return feats
+        gain = self._gains(reset, n, feats.device)
+        memory = feats[:, self.columns]
+        mean = memory.mean(dim=0)
+        feats = feats.clone()
+        feats[:, self.columns] = mean + gain[:, None] * (memory - mean)
+        return feats
+
+    def _swap(self, feats: torch.Tensor) -> torch.Tensor:
+        """Swapped and held memory rows (``p``, ``hold``); the draws of the setting before gains existed."""
+        n = feats.shape[0]
+        if self.p + self.hold == 0.0:
             return feats
         draw = torch.rand(n, device=feats.device)
         rows = (draw < self.p).nonzero().flatten()

@@ -57,7 +57,7 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("reward", "approach_speed_mps"): 1.0, ("reward", "lambda_approach"): -0.01,
     ("train", "coverage", "pool"): "stage", ("train", "final_rows", "goal_fraction"): 0.0,
     ("train", "final_rows", "goal_margin_m"): 3.0, ("train", "final_endpoint_clearance_m"): None,
-    ("train", "final_stall_start"): None,
+    ("train", "final_stall_start"): None, ("train", "memory_gain_range"): None,
     ("scene", "stall_start"): {"fraction": 0.0, "standoff_range_m": [1.0, 2.5], "goal_range_m": [2.5, 8.0]}}
 """Settings added after run folders existed -> the behaviour before they did: they enter the hashes only when
 set away from that value, so that a new option leaves every existing run folder and shared artifact resumable
@@ -285,13 +285,15 @@ class Pipeline:
 
     def _ppo(self, stage_cfg, encoder: FrozenEncoder, folder: Path, label: str, pool,
              curve_path: Path | None = None, memory_swap: float = 0.0,
-             memory_hold: float = 0.0, final: bool = False) -> dict[str, Any]:
+             memory_hold: float = 0.0, memory_gain_range: tuple[float, float] | None = None,
+             final: bool = False) -> dict[str, Any]:
         from .ppo import PPOTrainer
 
         cfg, plan = (self.final_cfg, self.final_eval_plan) if final else (self.cfg, self.eval_plan)
         trainer = PPOTrainer(cfg, stage_cfg, pool, encoder, folder, device=self.device,
                              seed=self.cfg.seed, eval_plan=plan, curve_path=curve_path,
-                             memory_swap=memory_swap, memory_hold=memory_hold)
+                             memory_swap=memory_swap, memory_hold=memory_hold,
+                             memory_gain_range=memory_gain_range)
         if trainer.iteration:
             self.log(f"{label}: resuming from iteration {trainer.iteration}")
         with progress_bar(self.progress) as bar:
@@ -444,7 +446,7 @@ class Pipeline:
         summary = self._ppo(self.cfg.train.final, encoder, folder, f"stage 4/6 final policy ({self.variant})",
                             self.final_pool(), curve_path=self.out_dir / "curve.csv",  # kept current meanwhile
                             memory_swap=self.cfg.train.memory_swap, memory_hold=self.cfg.train.memory_hold,
-                            final=True)
+                            memory_gain_range=self.cfg.train.memory_gain_range, final=True)
         actor = summary.pop("actor")
 
         def save() -> dict[str, Any]:

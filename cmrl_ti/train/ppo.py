@@ -101,12 +101,14 @@ class PPOTrainer:
         curve_path: Where else to keep ``curve.csv`` up to date (the run folder's, ``runs/NAME/curve.csv``).
         memory_swap: :class:`~cmrl_ti.task.vec_env.MemorySwap` probability of the training environments (0: off).
         memory_hold: :class:`~cmrl_ti.task.vec_env.MemorySwap` probability of a held (mean) memory (0: off).
+        memory_gain_range: :class:`~cmrl_ti.task.vec_env.MemorySwap` per-episode memory gain range (None: off).
     """
 
     def __init__(self, cfg: Config, stage: PolicyStageConfig, scenes: SceneBatch, encoder: FrozenEncoder,
                  out_dir: str | Path, *, device: torch.device | str = "cpu", seed: int = 0,
                  eval_plan=None, num_envs: int | None = None, curve_path: str | Path | None = None,
-                 memory_swap: float = 0.0, memory_hold: float = 0.0) -> None:
+                 memory_swap: float = 0.0, memory_hold: float = 0.0,
+                 memory_gain_range: tuple[float, float] | None = None) -> None:
         from . import distributed
 
         self.ranks = distributed.current()
@@ -123,7 +125,8 @@ class PPOTrainer:
         self.encoder = encoder
         if num_envs is None and self.ranks.distributed:
             num_envs = distributed.split_envs(cfg.num_envs, self.ranks)
-        features = MemorySwap(encoder, memory_swap, memory_hold) if memory_swap + memory_hold > 0 else encoder
+        corrupt = memory_swap + memory_hold > 0 or memory_gain_range is not None
+        features = MemorySwap(encoder, memory_swap, memory_hold, memory_gain_range) if corrupt else encoder
         self.env = CmrlVecEnv(cfg, scenes, device=self.device, features=features, num_envs=num_envs)
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model summaries
             self.runner = distributed.runner_class()(self.env, cfg.train.ppo.runner_cfg(),
