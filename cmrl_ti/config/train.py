@@ -252,7 +252,8 @@ class TrainConfig:
     """Final stage only: each episode hears its LSTM features at a gain drawn from ``[low, high]`` (``0 <= low
     <= high <= 1``) around the batch's mean (:class:`~cmrl_ti.task.vec_env.MemorySwap`), the attenuation the
     calibrate stage later folds into the exported actor, so that the calibrated gain is one the actor was
-    trained at. None (default): gain 1. Measured in ``docs/experiments.md`` (E48). Ignored without an LSTM."""
+    trained at. None (default): gain 1. Off by default: over four CMRL seeds it halved the mean extra-large
+    failures and cost ultra-small (E48 in ``docs/experiments.md``). Ignored without an LSTM."""
     calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
     """The calibrate stage: the memory gain folded into the exported actor (memory variants only)."""
     eval_protocol: str = "validation"
