@@ -66,7 +66,8 @@ def test_every_stage_produces_loadable_artifacts(cmrl_run):
     from cmrl_ti.train.curves import read_curve
 
     root, _cfg, pipe, run = cmrl_run
-    assert list(run["stages"]) == ["initial", "collect", "represent", "final", "calibrate", "export"]
+    assert list(run["stages"]) == ["initial", "collect", "represent", "refit", "final", "calibrate", "export"]
+    assert run["stages"]["refit"]["off"]  # the refit round is off by default
     for name in ("initial", "dataset", "vae-ca", "lstm-ca"):
         assert (pipe.shared(name) / "stage.json").is_file(), name
     ds = load_dataset(pipe.shared("dataset") / "data")
@@ -620,6 +621,60 @@ def test_stage_2_can_fly_the_final_pool(rt, tmp_path, monkeypatch):
     assert read_dataset_manifest(pipe.shared("dataset") / "data")["collect"]["pool"] == "final"
     with pytest.raises(ValueError, match="pool"):
         tiny_cfg("train.coverage.pool=test")
+
+
+def test_refit_round_fine_tunes_every_fit_on_the_source_policys_flights(rt, tmp_path):
+    """train.refit.source: a run of the source variant (shared, refit off) flies the refit dataset in the
+    final pool; the variant's VAE and LSTM are fine-tuned from the first round's weights on it, the final stage
+    trains on that encoder, and the same command again retrains nothing."""
+    import numpy as np
+
+    from cmrl_ti.represent.dataset import load_dataset
+    from cmrl_ti.represent.encoder import FrozenEncoder
+    from cmrl_ti.represent.memory import load_memory
+    from cmrl_ti.represent.vae import load_vae
+    from cmrl_ti.train.pipeline import Pipeline, run_config_hash, stage_keys
+
+    plain, cfg = tiny_cfg(), tiny_cfg("train.refit.source=carl", "train.refit.episodes=3")
+    first = stage_keys(plain)
+    keys = stage_keys(cfg)
+    assert {k: keys[k] for k in first} == first  # the first round is the one a run without refit makes
+    assert set(keys) - set(first) == {"source", "refit-dataset", "vae-ca-refit", "vae-raw-refit", "lstm-ca-refit",
+                                      "lstm-raw-refit"}
+    assert stage_keys(tiny_cfg("train.refit.episodes=9")) == first  # off: its other settings change nothing
+    assert run_config_hash(tiny_cfg("train.refit.lr_scale=0.5")) == run_config_hash(plain)
+    assert run_config_hash(cfg) != run_config_hash(plain)
+    more = stage_keys(tiny_cfg("train.refit.source=carl", "train.refit.episodes=5"))
+    assert more["source"] == keys["source"] and more["refit-dataset"] != keys["refit-dataset"]
+    slower = stage_keys(tiny_cfg("train.refit.source=carl", "train.refit.episodes=3", "train.refit.lr_scale=0.1"))
+    assert {k for k in keys if keys[k] != slower[k]} == {"vae-ca-refit", "vae-raw-refit", "lstm-ca-refit",
+                                                          "lstm-raw-refit"}
+    assert stage_keys(tiny_cfg("train.refit.source=cmrl"))["source"].startswith("source-cmrl-")
+
+    pipe = Pipeline(cfg, "cmrl", tmp_path / "runs" / "cmrl", export_dir=tmp_path / "policies" / "cmrl",
+                    device=rt.torch_device, progress=False, log=lambda s: None)
+    pipe._eval_plan = small_eval_plan(cfg)
+    run = pipe.run()
+    refit = run["stages"]["refit"]
+    assert not refit["skipped"] and refit["dataset"]["episodes"] == 3
+    source = pipe.shared("source")
+    assert read_manifest(source / "policy")["variant"] == "carl"
+    assert json.loads((source / "run.json").read_text())["stages"]["refit"]["off"]  # the source has no round
+    data = pipe.shared("refit-dataset") / "data"
+    assert load_dataset(data).episodes == 3
+    assert json.loads((data / "manifest.json").read_text())["policy"] == str(source / "policy")
+    for name, load in (("vae-ca", load_vae), ("lstm-ca", load_memory)):
+        before = load(pipe.shared(name) / ("vae.pt" if name.startswith("vae") else "memory.pt"))[0].state_dict()
+        after = load(pipe.shared(f"{name}-refit") / ("vae.pt" if name.startswith("vae") else "memory.pt"))[0]
+        assert any(not torch.equal(before[k], v) for k, v in after.state_dict().items()), name
+    shipped = FrozenEncoder.load(tmp_path / "policies" / "cmrl" / "encoder", camera=cfg.camera)
+    refitted = pipe.encoder(refit=True)
+    for a, b in ((shipped.vae, refitted.vae), (shipped.memory, refitted.memory)):
+        assert all(np.array_equal(x.detach().numpy(), y.detach().numpy())
+                   for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    assert "refit" in read_manifest(tmp_path / "policies" / "cmrl")["stage_wall_s"]
+    again = pipe.run()
+    assert again["stages"]["refit"]["skipped"] and again["stages"]["final"]["skipped"]
 
 
 def test_settings_added_later_keep_old_hashes_at_their_default(tmp_path):

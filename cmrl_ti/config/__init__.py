@@ -36,15 +36,15 @@ from .sim import (
     camera_profile,
     scene_preset,
 )
-from .train import CalibrateConfig, CoverageConfig, PolicyStageConfig, PPOConfig, TrainConfig
+from .train import CalibrateConfig, CoverageConfig, PolicyStageConfig, PPOConfig, RefitConfig, TrainConfig
 
 __all__ = ["CAMERA_PROFILES", "MAX_BATCH_PIXELS", "MAX_ENVS", "MAX_IMAGE_SIDE_PX", "SAMPLING_MODES", "SCENE_PRESETS",
            "TEST_PRESETS",
            "AirframeConfig", "ArenaConfig", "CalibrateConfig", "CameraConfig", "CollisionAwareConfig", "Config",
            "ConfigError", "CoverageConfig", "DeployConfig", "DepthNoiseConfig", "DynamicsConfig", "EpisodeConfig",
-           "FitConfig", "MemoryConfig", "PPOConfig", "PoleRowConfig", "PolicyStageConfig", "RepresentConfig",
-           "RewardConfig", "SceneConfig", "ScenePreset", "StallStartConfig", "TrainConfig", "VAEConfig",
-           "camera_profile", "check", "scene_preset"]
+           "FitConfig", "MemoryConfig", "PPOConfig", "PoleRowConfig", "PolicyStageConfig", "RefitConfig",
+           "RepresentConfig", "RewardConfig", "SceneConfig", "ScenePreset", "StallStartConfig", "TrainConfig",
+           "VAEConfig", "camera_profile", "check", "scene_preset"]
 
 
 @dataclass(frozen=True, kw_only=True)

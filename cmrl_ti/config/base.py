@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Self
 
 
 class ConfigError(ValueError):
@@ -46,3 +48,10 @@ class FitConfig:
         check(self.max_epochs >= 1, "max_epochs", "must be >= 1")
         check(self.time_budget_s > 0, "time_budget_s", "must be positive")
         check(self.patience >= 1, "patience", "must be >= 1")
+
+    def finetuning(self, lr_scale: float, max_epochs: int | None = None) -> Self:
+        """These settings for fine-tuning existing weights: ``lr_scale`` times the learning rate (and
+        ``max_epochs`` in place of the cap, when given).
+        """
+        return dataclasses.replace(self, learning_rate=self.learning_rate * lr_scale,
+                                   max_epochs=max_epochs or self.max_epochs)

@@ -189,6 +189,32 @@ class CalibrateConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class RefitConfig:
+    """The optional refit round (the ``refit`` stage, between ``represent`` and ``final``): a final policy of
+    ``source`` is trained on the first-round representation (a whole run of its own, shared by every variant),
+    flies ``episodes`` episodes in the final stage's pool with stage 2's coverage mix, and every variant's VAE
+    (and LSTM) is fine-tuned on those frames before its final stage starts from scratch. Departure from the
+    paper (none there), measured in ``docs/experiments.md`` (E50, E51): stage 2's slow initial flights are
+    not the states a final policy flies. Off by default (``source: null``).
+    """
+
+    source: str | None = None
+    """Variant whose final policy flies the refit frames (``vanilla``, ``carl``, ``merl`` or ``cmrl``); None:
+    no refit round."""
+    episodes: int = 600
+    """Episodes recorded with that policy (E50: 600 CMRL episodes, about 55 k frames)."""
+    lr_scale: float = 0.3
+    """The fine-tuning learning rates, as a fraction of ``represent.vae`` / ``represent.memory``'s (their
+    early stopping and time budgets apply unchanged)."""
+
+    def __post_init__(self) -> None:
+        check(self.source in (None, "vanilla", "carl", "merl", "cmrl"), "source",
+              f"must be null or one of vanilla, carl, merl, cmrl, got {self.source!r}")
+        check(self.episodes >= 1, "episodes", "must be >= 1")
+        check(0 < self.lr_scale <= 1, "lr_scale", f"must be in (0, 1], got {self.lr_scale}")
+
+
+@dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     """The six-stage pipeline (``cmrl train --variant``)."""
 
@@ -256,6 +282,8 @@ class TrainConfig:
     failures and cost ultra-small (E48 in ``docs/experiments.md``). Ignored without an LSTM."""
     calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
     """The calibrate stage: the memory gain folded into the exported actor (memory variants only)."""
+    refit: RefitConfig = field(default_factory=RefitConfig)
+    """The optional refit round (off by default): the representation fine-tuned on a final policy's flights."""
     eval_protocol: str = "validation"
     """Protocol of the periodic evaluations (early stop, checkpoint selection): ``validation`` (nominal
     diameters at radii 2.0-3.5 m) or ``training`` (the paper's: nominal at the training radius only)."""

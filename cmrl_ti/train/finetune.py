@@ -46,8 +46,8 @@ def finetune(data_dir: str | Path, policy_dir: str | Path, out_dir: str | Path, 
     actor = Actor.load(policy_dir / "actor.pt", policy_dir / "actor.json")
     target = ds.ca_m if enc.target == "ca" else ds.raw_m
     vcfg, mcfg = cfg.represent.vae, cfg.represent.memory
-    vcfg = dataclasses.replace(vcfg, learning_rate=vcfg.learning_rate * lr_scale, max_epochs=epochs or vcfg.max_epochs)
-    mcfg = dataclasses.replace(mcfg, learning_rate=mcfg.learning_rate * lr_scale, max_epochs=epochs or mcfg.max_epochs,
+    vcfg = vcfg.finetuning(lr_scale, epochs)
+    mcfg = dataclasses.replace(mcfg.finetuning(lr_scale, epochs),
                                hidden_dim=enc.memory.hidden_dim if enc.memory is not None else mcfg.hidden_dim,
                                horizon_steps=enc.horizon_steps or mcfg.horizon_steps)
     work = out_dir.parent / f".{out_dir.name}-work"

@@ -1,10 +1,13 @@
-"""The paper's training pipeline (Section 3) as six resumable stages.
+"""The paper's training pipeline (Section 3) as six resumable stages, and an optional seventh.
 
 1. ``initial``: PPO with a randomly initialised, frozen VAE encoder + LSTM in the nominal scenes, until the
    periodic evaluation reaches ``train.initial.stop_success`` (or its iteration budget);
 2. ``collect``: ``train.collect_episodes`` episodes flown by that policy, raw and CA depth (a representation
    dataset, ``represent/dataset.py``);
 3. ``represent``: the VAE (CA target for CaRL / CMRL, raw for VanillaRL / MeRL), then the LSTM for MeRL / CMRL;
+3b. ``refit`` (optional, ``train.refit``; off by default): a final policy of ``train.refit.source`` trained
+   on the first-round representation (a whole run of its own, in the shared folder) flies new episodes in the
+   final stage's pool, and the variant's VAE (and LSTM) is fine-tuned on them (a departure from the paper);
 4. ``final``: PPO from scratch on ``[s_t, features]`` of the frozen encoder;
 5. ``calibrate``: the memory variants' memory gain, chosen on nominal-size validation flights
    (``train/calibrate.py``; a departure from the paper, ``paper.yaml`` turns it off);
@@ -12,7 +15,8 @@
 
 Stages 1-3 produce artifacts that several variants share: they live under ``shared_dir`` (default
 ``runs/shared``) in folders named by the stage and a hash of every setting they depend on (``initial-<hash>``,
-``dataset-<hash>``, ``vae-ca-<hash>``, ``lstm-ca-<hash>``, ...), so CaRL and CMRL train one CA VAE and all four
+``dataset-<hash>``, ``vae-ca-<hash>``, ``lstm-ca-<hash>``, ...; the refit round's ``source-<variant>-<hash>``,
+``refit-dataset-<hash>``, ``vae-ca-refit-<hash>``, ...), so CaRL and CMRL train one CA VAE and all four
 variants fly one dataset, and a changed setting never reuses a stale artifact. A file lock serialises
 variants that run side by side. A stage is complete when its folder holds ``stage.json``; running the same
 command again skips complete stages and resumes the PPO stages from their last checkpoint.
@@ -45,7 +49,7 @@ from ..progress import progress_bar
 from ..represent.encoder import VARIANTS, FrozenEncoder
 from . import distributed
 
-STAGES = ("initial", "collect", "represent", "final", "calibrate", "export")
+STAGES = ("initial", "collect", "represent", "refit", "final", "calibrate", "export")
 TRAINED_VARIANTS = ("vanilla", "carl", "merl", "cmrl")
 STAGE_FILE = "stage.json"
 
@@ -77,7 +81,29 @@ def _hashed_settings(cfg: Config) -> dict[str, Any]:
             section = section[key]
         if section[path[-1]] == before:
             del section[path[-1]]
+    if d["train"]["refit"]["source"] is None:  # added later: off, the refit round's settings change nothing
+        del d["train"]["refit"]
     return d
+
+
+def without_refit(cfg: Config) -> Config:
+    """``cfg`` with the refit round off: the configuration of the refit round's source run."""
+    from ..config import RefitConfig
+
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, refit=RefitConfig()))
+
+
+def run_config_hash(cfg: Config) -> str:
+    """The hash a run folder is made for: every setting that changes what the run trains.
+
+    Deployment settings do not change what training produces, the final stage's iteration budget may grow
+    (the run then continues from its checkpoint), and the calibrate stage keys itself (``calibration_key``:
+    it is redone when its settings or the final actor change).
+    """
+    d = {k: v for k, v in _hashed_settings(cfg).items() if k != "deploy"}
+    d["train"] = {**{k: v for k, v in d["train"].items() if k != "calibrate"},
+                  "final": {k: v for k, v in d["train"]["final"].items() if k != "max_iterations"}}
+    return _hash(d)
 
 
 def stage_keys(cfg: Config) -> dict[str, str]:
@@ -98,6 +124,16 @@ def stage_keys(cfg: Config) -> dict[str, str]:
         vae = _hash("vae", target, dataset, d["represent"]["vae"])
         keys[f"vae-{target}"] = f"vae-{target}-{vae}"
         keys[f"lstm-{target}"] = f"lstm-{target}-{_hash('lstm', vae, d['represent']['memory'])}"
+    if (refit := d["train"].get("refit")) is not None:  # present only when the round is on
+        source = _hash("source", refit["source"], run_config_hash(without_refit(cfg)))
+        keys["source"] = f"source-{refit['source']}-{source}"
+        data = _hash("refit-dataset", source, refit["episodes"], d["train"]["collect_envs"], d["represent"]["ca"],
+                     d["train"]["coverage"])
+        keys["refit-dataset"] = f"refit-dataset-{data}"
+        for target in ("ca", "raw"):
+            vae = _hash("vae-refit", keys[f"vae-{target}"], data, refit["lr_scale"])
+            keys[f"vae-{target}-refit"] = f"vae-{target}-refit-{vae}"
+            keys[f"lstm-{target}-refit"] = f"lstm-{target}-refit-{_hash('lstm-refit', vae, keys[f'lstm-{target}'])}"
     return keys
 
 
@@ -181,13 +217,7 @@ class Pipeline:
 
     def _check_run_folder(self) -> dict[str, Any]:
         """Refuse to resume a run folder made with another variant or configuration."""
-        # Deployment settings do not change what training produces, the final stage's iteration budget may
-        # grow (the run then continues from its checkpoint), and the calibrate stage keys itself
-        # (``calibration_key``: it is redone when its settings or the final actor change).
-        d = {k: v for k, v in _hashed_settings(self.cfg).items() if k != "deploy"}
-        d["train"] = {**{k: v for k, v in d["train"].items() if k != "calibrate"},
-                      "final": {k: v for k, v in d["train"]["final"].items() if k != "max_iterations"}}
-        cfg_hash = _hash(d)
+        cfg_hash = run_config_hash(self.cfg)
         if self.run_file.is_file():
             run = json.loads(self.run_file.read_text())
             if run["variant"] != self.variant or run["config_hash"] != cfg_hash:
@@ -266,7 +296,7 @@ class Pipeline:
         for stage in STAGES:
             t0 = time.perf_counter()
             rev = git_revision()
-            if self.encoder_from is not None and stage in ("initial", "collect", "represent"):
+            if self.encoder_from is not None and stage in ("initial", "collect", "represent", "refit"):
                 info = _on_main(self._given_encoder, stage)
             else:
                 info = getattr(self, f"_stage_{stage}")(stage in redo)
@@ -277,7 +307,9 @@ class Pipeline:
         return run
 
     def _given_encoder(self, stage: str) -> dict[str, Any]:
-        """Stages 1-3 with ``encoder_from``: nothing to train; the represent stage copies the encoder in."""
+        """Stages 1-3 (and the refit round) with ``encoder_from``: nothing to train; the represent stage copies
+        the encoder in.
+        """
         if stage == "represent":
             enc = FrozenEncoder.load(self.encoder_from, camera=self.cfg.camera, variant=self.variant)
             self._with_features(enc).save(self.out_dir / "encoder")
@@ -349,12 +381,22 @@ class Pipeline:
         return _on_main(self._collect, redo)
 
     def _collect(self, redo: bool) -> dict[str, Any]:
+        tc = self.cfg.train
+        return self._record_dataset("dataset", redo, policy=self.initial_policy, policy_name="initial",
+                                    pool=self.final_pool if tc.coverage.pool == "final" else self.pool,
+                                    world_cfg=self.cfg, episodes=tc.collect_episodes, label="stage 2/6 collect")
+
+    def _record_dataset(self, name: str, redo: bool, *, policy: Callable[[], Any], policy_name: str,
+                        pool: Callable[[], Any], world_cfg: Config, episodes: int, label: str) -> dict[str, Any]:
+        """Record the shared dataset ``name``: ``episodes`` episodes of ``policy()`` in ``pool()`` with stage 2's
+        coverage mix, raw and CA depth (rank 0 only).
+        """
         from ..agent.manifest import camera_signature
         from ..represent.collision_aware import CollisionAwareProcessor
         from ..represent.dataset import DatasetWriter, collect
         from ..sim.world import World
 
-        folder = self.shared("dataset")
+        folder = self.shared(name)
         with _locked(self.shared_dir / f"{folder.name}.lock"):
             if redo and folder.exists():
                 shutil.rmtree(folder)
@@ -364,36 +406,41 @@ class Pipeline:
                 shutil.rmtree(folder)
             t0 = time.perf_counter()
             cfg, tc = self.cfg, self.cfg.train
-            pool = self.final_pool() if tc.coverage.pool == "final" else self.pool()
-            world = World(cfg, pool, num_envs=min(tc.collect_envs, tc.collect_episodes), device=self.device,
+            world = World(world_cfg, pool(), num_envs=min(tc.collect_envs, episodes), device=self.device,
                           seed=cfg.seed + 1)
             ca = CollisionAwareProcessor(cfg.camera, cfg.represent.ca, self.device)
             writer = DatasetWriter(folder / "data", manifest_extra={
-                "camera": camera_signature(cfg.camera), "config": to_dict(cfg), "policy": "initial",
+                "camera": camera_signature(cfg.camera), "config": to_dict(cfg), "policy": policy_name,
                 "collect": {"envs": world.num_envs, "seed": cfg.seed, "preset": cfg.scene.preset,
-                            "pool": tc.coverage.pool}})
+                            "pool": "final" if pool == self.final_pool else tc.coverage.pool}})
             with progress_bar(self.progress) as bar:
-                task = bar.add_task("stage 2/6 collect", total=tc.collect_episodes, info="episodes")
-                manifest = collect(world, self.initial_policy(), ca, episodes=tc.collect_episodes, writer=writer,
+                task = bar.add_task(label, total=episodes, info="episodes")
+                manifest = collect(world, policy(), ca, episodes=episodes, writer=writer,
                                    progress=lambda k: bar.advance(task, k), coverage=tc.coverage, seed=cfg.seed + 2)
-            self.log(f"dataset: {manifest['episodes']} episodes, {manifest['frames']} frames, kinds "
+            self.log(f"{name}: {manifest['episodes']} episodes, {manifest['frames']} frames, kinds "
                      f"{manifest['kinds']}")
             return _finish(folder, {"episodes": manifest["episodes"], "frames": manifest["frames"],
-                                    "kinds": manifest["kinds"],
+                                    "kinds": manifest["kinds"], "policy": policy_name,
                                     "folder": str(folder), "wall_s": time.perf_counter() - t0})
 
     def _stage_represent(self, redo: bool) -> dict[str, Any]:
         return _on_main(self._represent, redo)
 
-    def _represent(self, redo: bool) -> dict[str, Any]:
+    def _represent(self, redo: bool, refit: bool = False) -> dict[str, Any]:
+        """Fit the variant's VAE (and LSTM) on stage 2's dataset, or with ``refit`` fine-tune them on the refit
+        dataset at ``train.refit.lr_scale`` of the learning rates; save the encoder into the run folder.
+        """
         from ..represent.dataset import load_dataset
+        from ..represent.memory import load_memory
         from ..represent.training import train_memory, train_vae
+        from ..represent.vae import load_vae
 
         info: dict[str, Any] = {}
         cfg = self.cfg
         ds = None
-        names = [f"vae-{self.target}"] + ([f"lstm-{self.target}"] if self.uses_memory else [])
-        for name in names:
+        first = [f"vae-{self.target}"] + ([f"lstm-{self.target}"] if self.uses_memory else [])
+        names = [f"{n}-refit" for n in first] if refit else first
+        for name, before in zip(names, first):
             folder = self.shared(name)
             with _locked(self.shared_dir / f"{folder.name}.lock"):
                 if redo and folder.exists():
@@ -402,20 +449,27 @@ class Pipeline:
                     info[name] = {**done, "skipped": True}
                     continue
                 if ds is None:
-                    ds = load_dataset(self.shared("dataset") / "data")
+                    ds = load_dataset(self.shared("refit-dataset" if refit else "dataset") / "data")
                 max_range = float(ds.manifest["camera"]["max_range_m"])
                 target = ds.ca_m if self.target == "ca" else ds.raw_m
+                vcfg, mcfg, init = cfg.represent.vae, cfg.represent.memory, None
+                if refit:  # from the first round's weights, at a fraction of its learning rates
+                    scale = cfg.train.refit.lr_scale
+                    vcfg, mcfg = vcfg.finetuning(scale), mcfg.finetuning(scale)
+                    path = self.shared(before) / ("vae.pt" if name.startswith("vae") else "memory.pt")
+                    model = (load_vae if name.startswith("vae") else load_memory)(path)[0]
+                    init = {k: v.contiguous() for k, v in model.state_dict().items()}
                 t0 = time.perf_counter()
                 if name.startswith("vae"):
-                    metrics = train_vae(ds.raw_m, target, ds.episode, max_range, cfg.represent.vae, folder,
+                    metrics = train_vae(ds.raw_m, target, ds.episode, max_range, vcfg, folder,
                                         device=self.device, seed=cfg.seed, progress=self.progress,
                                         meta_extra={"target": self.target, "seed": cfg.seed,
-                                                    "camera_profile": cfg.camera.profile})
+                                                    "camera_profile": cfg.camera.profile}, init_state_dict=init)
                 else:
                     metrics = train_memory(ds.raw_m, target, ds.episode, ds.step, self.shared(names[0]) / "vae.pt",
-                                           max_range, cfg.represent.memory, folder, device=self.device,
+                                           max_range, mcfg, folder, device=self.device,
                                            seed=cfg.seed, progress=self.progress,
-                                           val_fraction=cfg.represent.vae.val_fraction)
+                                           val_fraction=cfg.represent.vae.val_fraction, init_state_dict=init)
                 metrics["wall_s"] = time.perf_counter() - t0
                 self.log(f"{name}: held-out loss {metrics['best_val_loss']:.2f} after {metrics['epochs']} epochs "
                          f"({metrics['wall_s'] / 60:.1f} min)")
@@ -423,13 +477,60 @@ class Pipeline:
         info["wall_s"] = sum(float(info[n]["wall_s"]) for n in names)  # what the artifacts took, shared or not
         info["skipped"] = all(info[n].get("skipped") for n in names)
         info["git_revision"] = ",".join(dict.fromkeys(str(info[n].get("git_revision")) for n in names))
-        self.encoder().save(self.out_dir / "encoder")
+        self.encoder(refit=refit).save(self.out_dir / "encoder")
         return info
 
-    def encoder(self) -> FrozenEncoder:
-        """The variant's frozen encoder, from the shared VAE (and LSTM) checkpoints."""
-        vae = self.shared(f"vae-{self.target}") / "vae.pt"
-        mem = self.shared(f"lstm-{self.target}") / "memory.pt" if self.uses_memory else None
+    def _stage_refit(self, redo: bool) -> dict[str, Any]:
+        """The optional refit round: the source run (every rank: its PPO stages are distributed), then on rank 0
+        its flights recorded and the variant's representation fine-tuned on them.
+        """
+        refit = self.cfg.train.refit
+        if refit.source is None:
+            return {"skipped": True, "off": True, "wall_s": 0.0}
+        source = self._refit_source()
+        info = _on_main(self._refit, redo)
+        info["source"] = source
+        info["wall_s"] = sum(float(x.get("wall_s", 0.0)) for x in (source, info["dataset"], info["fit"]))
+        info["skipped"] = all(x.get("skipped") for x in (source, info["dataset"], info["fit"]))
+        return info
+
+    def _refit_source(self) -> dict[str, Any]:
+        """Train (or find) the refit round's source: a whole run of ``train.refit.source`` without the refit
+        round, in the shared folder, exported into its ``policy/``.
+        """
+        folder, variant = self.shared("source"), self.cfg.train.refit.source
+        with _locked(self.shared_dir / f"{folder.name}.lock"):
+            if (done := _on_main(read_stage, folder)) is not None:
+                return {**done, "skipped": True}
+            t0 = time.perf_counter()
+            self.log(f"refit: training its source, a {variant} run, in {folder}")
+            inner = Pipeline(without_refit(self.cfg), variant, folder, export_dir=folder / "policy",
+                             shared_dir=self.shared_dir, device=self.device, progress=self.progress, log=self.log)
+            # the same configuration but for the refit round: the same pools and periodic evaluations
+            inner._pool, inner._final_pool = self._pool, self._final_pool
+            inner._eval_plan, inner._final_eval_plan = self._eval_plan, self._final_eval_plan
+            run = inner.run()
+            stages = {s: float(run["stages"][s]["wall_s"]) for s in STAGES if s in run["stages"]}
+            return _on_main(_finish, folder, {"variant": variant, "policy": str(folder / "policy"),
+                                              "stage_wall_s": stages, "wall_s": time.perf_counter() - t0})
+
+    def _refit(self, redo: bool) -> dict[str, Any]:
+        from ..agent.loading import load_policy
+
+        policy_dir = self.shared("source") / "policy"
+        dataset = self._record_dataset(
+            "refit-dataset", redo, policy=lambda: load_policy(str(policy_dir), self.final_cfg, self.device),
+            policy_name=str(policy_dir), pool=self.final_pool, world_cfg=self.final_cfg,
+            episodes=self.cfg.train.refit.episodes, label=f"refit: collect ({self.cfg.train.refit.source})")
+        return {"dataset": dataset, "fit": self._represent(redo, refit=True)}
+
+    def encoder(self, refit: bool = False) -> FrozenEncoder:
+        """The variant's frozen encoder, from the shared VAE (and LSTM) checkpoints (``refit``: the refit
+        round's).
+        """
+        suffix = "-refit" if refit else ""
+        vae = self.shared(f"vae-{self.target}{suffix}") / "vae.pt"
+        mem = self.shared(f"lstm-{self.target}{suffix}") / "memory.pt" if self.uses_memory else None
         return self._with_features(FrozenEncoder.from_checkpoints(vae, mem, variant=self.variant, device=self.device))
 
     def _with_features(self, encoder: FrozenEncoder) -> FrozenEncoder:
@@ -511,8 +612,9 @@ class Pipeline:
         encoder = FrozenEncoder.load(self.out_dir / "encoder", camera=self.cfg.camera, variant=self.variant)
         actor, calibration = applied_calibration(encoder, Actor.load(folder / "actor.pt", folder / "actor.json"),
                                                  run["stages"].get("calibrate"))
-        timings = {s: float(run["stages"][s]["wall_s"]) for s in STAGES if s in run["stages"]}
-        revisions = {s: run["stages"][s].get("git_revision") for s in STAGES if s in run["stages"]}
+        ran = [s for s in STAGES if s in run["stages"] and not run["stages"][s].get("off")]  # not the round off
+        timings = {s: float(run["stages"][s]["wall_s"]) for s in ran}
+        revisions = {s: run["stages"][s].get("git_revision") for s in ran}
         report = export_policy(self.export_dir, encoder, actor, self.cfg, variant=self.variant,
                                curve=self.out_dir / "curve.csv", stage_wall_s=timings,
                                git_revisions={"run": run.get("git_revision"), **revisions},
