@@ -17,8 +17,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train", parents=[config_options()], help="train a variant end to end (or one representation stage)",
         description="Run the paper's pipeline for one variant: initial policy (random frozen encoder), "
-                    "collect, represent (VAE, LSTM), final policy, calibrate (the memory variants' memory "
-                    "gain), export to policies/<variant>. Completed "
+                    "collect, represent (VAE, LSTM), the optional refit round (train.refit.source: a "
+                    "source run's flights fine-tune the VAE and LSTM), final policy, calibrate (the memory "
+                    "variants' memory gain), export to policies/<variant>. Completed "
                     "stages are skipped and PPO resumes from its last checkpoint, so an interrupted run "
                     "continues when the same command is run again. Stages 1-3 are shared between variants "
                     "(see --shared).")
@@ -27,12 +28,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--export", default=None, metavar="DIR", help="policy folder to write (default: policies/VARIANT)")
     p.add_argument("--shared", default=None, metavar="DIR",
                    help="folder of artifacts shared between variants (default: shared/ next to --out)")
-    p.add_argument("--from-stage", choices=("initial", "collect", "represent", "final", "calibrate", "export"),
+    p.add_argument("--from-stage", choices=("initial", "collect", "represent", "refit", "final", "calibrate",
+                                            "export"),
                    default=None,
                    help="redo this stage and every later one")
     p.add_argument("--encoder", default=None, metavar="DIR",
                    help="train only the final policy, on this saved encoder (e.g. policies/cmrl/encoder): "
-                        "stages 1-3 are skipped")
+                        "stages 1-3 and the refit round are skipped")
     p.add_argument("--seed", type=int, default=None, help="seed (default: the configuration's, 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
     p.set_defaults(func=run_pipeline)

@@ -67,3 +67,13 @@ def test_demo_renders_and_flies(rt, tmp_path, capsys):
     for name in ("depth_start.png", "flights.png", "scene.json", "depth_start.npy"):
         assert (out / name).stat().st_size > 0, name
     assert "success rate" in capsys.readouterr().out
+
+
+def test_train_from_stage_offers_every_pipeline_stage():
+    """``--from-stage`` lists the pipeline's stages, in order (the refit round included)."""
+    from cmrl_ti.cli.main import build_parser
+    from cmrl_ti.train.pipeline import STAGES
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    action = next(a for a in sub.choices["train"]._actions if a.dest == "from_stage")
+    assert tuple(action.choices) == STAGES
