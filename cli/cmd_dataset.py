@@ -20,6 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--preset", default=None, help="scene preset (default: the config's, nominal)")
     c.add_argument("--pool", type=int, default=32, help="scenes in the pool episodes draw from (default 32)")
     c.add_argument("--seed", type=int, default=0, help="seed of scenes and endpoints")
+    c.add_argument("--coverage", action="store_true",
+                   help="fly stage 2's mix of episode kinds (train.coverage: action noise, yaw offsets, wall "
+                        "flights) instead of the policy's own flights only")
     c.add_argument("--frames-per-shard", type=int, default=2000, help="frames per shard file (default 2000)")
     c.add_argument("--out", required=True, help="dataset folder, e.g. data/NAME (must not hold a dataset)")
     c.set_defaults(func=run_collect)
@@ -72,13 +75,16 @@ def run_collect(args: argparse.Namespace) -> int:
     writer = DatasetWriter(args.out, frames_per_shard=args.frames_per_shard, manifest_extra={
         "camera": camera_signature(cfg.camera), "config": to_dict(cfg), "policy": args.policy,
         "collect": {"envs": args.envs, "pool": args.pool, "seed": args.seed, "preset": cfg.scene.preset,
+                    "coverage": args.coverage,
                     "scene_seeds": [s.seed for s in scenes.scenes]}})
     with Progress() as bar:
         task = bar.add_task(f"recording episodes with {args.policy}", total=args.episodes)
         manifest = collect(world, policy, ca, episodes=args.episodes, writer=writer,
-                           progress=lambda k: bar.advance(task, k))
-    print(f"{manifest['episodes']} episodes, {manifest['frames']} frames in {len(manifest['shards'])} shards "
-          f"-> {args.out}")
+                           progress=lambda k: bar.advance(task, k),
+                           coverage=cfg.train.coverage if args.coverage else None, seed=args.seed)
+    kinds = ", ".join(f"{k} {n}" for k, n in manifest["kinds"].items() if n)
+    print(f"{manifest['episodes']} episodes ({kinds}), {manifest['frames']} frames in {len(manifest['shards'])} "
+          f"shards -> {args.out}")
     return 0
 
 

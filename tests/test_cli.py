@@ -77,3 +77,19 @@ def test_train_from_stage_offers_every_pipeline_stage():
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     action = next(a for a in sub.choices["train"]._actions if a.dest == "from_stage")
     assert tuple(action.choices) == STAGES
+
+
+def test_dataset_collect_with_coverage_records_the_configured_mix(rt, tmp_path, capsys):
+    """``--coverage`` flies ``train.coverage``'s kinds; without it every episode is the policy's own."""
+    from cmrl_ti.represent.dataset import read_manifest
+
+    common = ["dataset", "collect", "--policy", "baseline/reactive", "--episodes", "4", "--envs", "4", "--pool", "2",
+              "--set", "episode.max_episode_s=1.0", "--set", "camera.width_px=32", "--set", "camera.height_px=32"]
+    mix = ["--set", "train.coverage.noisy_fraction=0.25", "--set", "train.coverage.yaw_fraction=0.0",
+           "--set", "train.coverage.wall_fraction=0.5"]
+    assert main(common + mix + ["--coverage", "--out", str(tmp_path / "mixed")]) == 0
+    assert "plain 1, noisy 1, wall 2" in capsys.readouterr().out
+    manifest = read_manifest(tmp_path / "mixed")
+    assert manifest["kinds"] == {"plain": 1, "noisy": 1, "yaw": 0, "wall": 2} and manifest["collect"]["coverage"]
+    assert main(common + mix + ["--out", str(tmp_path / "own")]) == 0
+    assert read_manifest(tmp_path / "own")["kinds"] == {"plain": 4, "noisy": 0, "yaw": 0, "wall": 0}

@@ -129,8 +129,9 @@ class DatasetWriter:
         self._write_manifest()
 
     def close(self) -> dict[str, Any]:
-        """Flush what is left and return the manifest."""
+        """Flush what is left, write the manifest and return it."""
         self.flush()
+        self._write_manifest()
         return self.manifest
 
     def _write_manifest(self) -> None:
@@ -219,7 +220,7 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
         max_steps: Episode time limit in steps (default: the configuration's).
         progress: Called with 1 for every recorded episode.
         coverage: A ``CoverageConfig`` (the mix of episode kinds, :func:`episode_kinds`), or None: the
-            policy's own flights only. The returned manifest counts the kinds under ``"kinds"``.
+            policy's own flights only. The manifest (returned and written) counts the kinds under ``"kinds"``.
         seed: Seed of the kinds' order and of the action noise.
     """
     from ..task import rollout
@@ -285,4 +286,5 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
                 mask = torch.zeros(n, dtype=torch.bool, device=world.device)
                 mask[restart] = True
                 policy.reset(mask)
-    return {**writer.close(), "kinds": kind_counts}
+    writer.manifest["kinds"] = kind_counts  # recorded in manifest.json too
+    return writer.close()
