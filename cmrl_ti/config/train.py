@@ -194,8 +194,10 @@ class RefitConfig:
     ``source`` is trained on the first-round representation (a whole run of its own, shared by every variant),
     flies ``episodes`` episodes in the final stage's pool with stage 2's coverage mix, and every variant's VAE
     (and LSTM) is fine-tuned on those frames before its final stage starts from scratch. Departure from the
-    paper (none there), measured in ``docs/experiments.md`` (E50, E51): stage 2's slow initial flights are
-    not the states a final policy flies. Off by default (``source: null``).
+    paper (none there) for stage 2's slow initial flights, which are not the states a final policy flies. Off
+    by default (``source: null``): ``docs/experiments.md`` (E50, E51) measured the round, as fine-tuned from the
+    shipped encoder, as negative for the ordering. It halves CaRL's ultra-small failures, while CMRL's four
+    seeds move within their spread.
     """
 
     source: str | None = None
