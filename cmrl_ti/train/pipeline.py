@@ -383,13 +383,13 @@ class Pipeline:
     def _collect(self, redo: bool) -> dict[str, Any]:
         tc = self.cfg.train
         return self._record_dataset("dataset", redo, policy=self.initial_policy, policy_name="initial",
-                                    pool=self.final_pool if tc.coverage.pool == "final" else self.pool,
+                                    pool=tc.coverage.pool,
                                     world_cfg=self.cfg, episodes=tc.collect_episodes, label="stage 2/6 collect")
 
     def _record_dataset(self, name: str, redo: bool, *, policy: Callable[[], Any], policy_name: str,
-                        pool: Callable[[], Any], world_cfg: Config, episodes: int, label: str) -> dict[str, Any]:
-        """Record the shared dataset ``name``: ``episodes`` episodes of ``policy()`` in ``pool()`` with stage 2's
-        coverage mix, raw and CA depth (rank 0 only).
+                        pool: str, world_cfg: Config, episodes: int, label: str) -> dict[str, Any]:
+        """Record the shared dataset ``name``: ``episodes`` episodes of ``policy()`` in the ``stage`` or ``final``
+        pool with stage 2's coverage mix, raw and CA depth (rank 0 only).
         """
         from ..agent.manifest import camera_signature
         from ..represent.collision_aware import CollisionAwareProcessor
@@ -406,13 +406,14 @@ class Pipeline:
                 shutil.rmtree(folder)
             t0 = time.perf_counter()
             cfg, tc = self.cfg, self.cfg.train
-            world = World(world_cfg, pool(), num_envs=min(tc.collect_envs, episodes), device=self.device,
+            scenes = self.final_pool() if pool == "final" else self.pool()
+            world = World(world_cfg, scenes, num_envs=min(tc.collect_envs, episodes), device=self.device,
                           seed=cfg.seed + 1)
             ca = CollisionAwareProcessor(cfg.camera, cfg.represent.ca, self.device)
             writer = DatasetWriter(folder / "data", manifest_extra={
                 "camera": camera_signature(cfg.camera), "config": to_dict(cfg), "policy": policy_name,
                 "collect": {"envs": world.num_envs, "seed": cfg.seed, "preset": cfg.scene.preset,
-                            "pool": "final" if pool == self.final_pool else tc.coverage.pool}})
+                            "pool": pool}})
             with progress_bar(self.progress) as bar:
                 task = bar.add_task(label, total=episodes, info="episodes")
                 manifest = collect(world, policy(), ca, episodes=episodes, writer=writer,
@@ -520,7 +521,7 @@ class Pipeline:
         policy_dir = self.shared("source") / "policy"
         dataset = self._record_dataset(
             "refit-dataset", redo, policy=lambda: load_policy(str(policy_dir), self.final_cfg, self.device),
-            policy_name=str(policy_dir), pool=self.final_pool, world_cfg=self.final_cfg,
+            policy_name=str(policy_dir), pool="final", world_cfg=self.final_cfg,
             episodes=self.cfg.train.refit.episodes, label=f"refit: collect ({self.cfg.train.refit.source})")
         return {"dataset": dataset, "fit": self._represent(redo, refit=True)}
 
