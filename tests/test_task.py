@@ -218,7 +218,7 @@ def test_memory_swap_replaces_only_memory_columns_with_another_rows():
     class Rows:  # features[i] = [i, i, 1000 + i, 1000 + i]: columns 2-3 play the memory
         feature_dim, memory_columns = 4, slice(2, 4)
 
-        def __call__(self, depth_m, reset):
+        def __call__(self, depth_m, reset, state=None):
             i = torch.arange(depth_m.shape[0], dtype=torch.float32)[:, None]
             return torch.cat([i, i, 1000 + i, 1000 + i], dim=1)
 
@@ -248,7 +248,7 @@ def test_memory_hold_gives_the_batch_mean_memory_and_leaves_the_swaps_drawn_as_b
     class Rows:  # features[i] = [i, 1000 + i, 2000 + 2 i]: columns 1-2 play the memory
         feature_dim, memory_columns = 3, slice(1, 3)
 
-        def __call__(self, depth_m, reset):
+        def __call__(self, depth_m, reset, state=None):
             i = torch.arange(depth_m.shape[0], dtype=torch.float32)[:, None]
             return torch.cat([i, 1000 + i, 2000 + 2 * i], dim=1)
 
@@ -277,7 +277,7 @@ def test_memory_gain_holds_per_episode_and_redraws_at_reset():
     class Rows:  # features[i] = [i, 1000 + i, 2000 + 2 i]: columns 1-2 play the memory
         feature_dim, memory_columns = 3, slice(1, 3)
 
-        def __call__(self, depth_m, reset):
+        def __call__(self, depth_m, reset, state=None):
             i = torch.arange(depth_m.shape[0], dtype=torch.float32)[:, None]
             return torch.cat([i, 1000 + i, 2000 + 2 * i], dim=1)
 

@@ -224,10 +224,11 @@ def test_actor_copy_matches_rsl_rl_deterministic_output(rt, tmp_path):
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("memory", ["hidden", "latent_past", "latent_both", None])
+@pytest.mark.parametrize("memory", ["hidden", "latent_past", "latent_both", "latent_past_scan", None])
 def test_onnx_equals_torch_on_recorded_inputs(rt, tmp_path, memory):
     from cmrl_ti.agent.actor import Actor
     from cmrl_ti.represent.encoder import FrozenEncoder
+    from cmrl_ti.represent.memory import Memory
     from cmrl_ti.train.export import export_onnx, record_inputs, verify_onnx
 
     cfg = tiny_cfg()
@@ -235,8 +236,13 @@ def test_onnx_equals_torch_on_recorded_inputs(rt, tmp_path, memory):
     if memory is None:
         enc = FrozenEncoder(enc.vae, None, variant="carl", max_range_m=10.0)
     else:
+        if memory.endswith("_scan"):  # an LSTM that reads the ego-motion too, with a scan head of 6 rays
+            torch.manual_seed(3)
+            enc = FrozenEncoder(enc.vae, Memory(8, 16, scan_bins=6, ego_motion=True), variant="random",
+                                max_range_m=10.0)
         enc = enc.with_memory_features(memory)
-        assert enc.feature_dim == {"hidden": 16, "latent_past": 2 * 8, "latent_both": 3 * 8}[memory]
+        assert enc.feature_dim == {"hidden": 16, "latent_past": 2 * 8, "latent_both": 3 * 8,
+                                   "latent_past_scan": 2 * 8 + 6}[memory]
     torch.manual_seed(0)
     actor = Actor(14 + enc.feature_dim, (16, 16))
     actor.obs_mean.normal_()
@@ -621,6 +627,31 @@ def test_stage_2_can_fly_the_final_pool(rt, tmp_path, monkeypatch):
     assert read_dataset_manifest(pipe.shared("dataset") / "data")["collect"]["pool"] == "final"
     with pytest.raises(ValueError, match="pool"):
         tiny_cfg("train.coverage.pool=test")
+
+
+def test_scan_head_and_ego_motion_key_the_stages_they_feed(rt, tmp_path, monkeypatch):
+    """represent.memory.scan_bins records scans in stage 2 (a dataset of its own, so every fit after it moves);
+    ego_motion changes only the LSTMs; at their defaults every key is as before. The fit reads both."""
+    from cmrl_ti.baselines.reactive import ReactiveController
+    from cmrl_ti.represent.dataset import load_dataset
+    from cmrl_ti.train.pipeline import Pipeline, stage_keys
+
+    plain = stage_keys(tiny_cfg())
+    assert stage_keys(tiny_cfg("represent.memory.scan_bins=0", "represent.memory.ego_motion=false")) == plain
+    scan = stage_keys(tiny_cfg("represent.memory.scan_bins=8"))
+    assert {k for k in plain if plain[k] != scan[k]} == {"dataset", "vae-ca", "vae-raw", "lstm-ca", "lstm-raw"}
+    ego = stage_keys(tiny_cfg("represent.memory.ego_motion=true"))
+    assert {k for k in plain if plain[k] != ego[k]} == {"lstm-ca", "lstm-raw"}
+
+    cfg = tiny_cfg("represent.memory.scan_bins=8", "represent.memory.ego_motion=true",
+                   "train.memory_features=latent_past_scan", "train.collect_episodes=3")
+    pipe = Pipeline(cfg, "cmrl", tmp_path / "run", device=rt.torch_device, progress=False, log=lambda s: None)
+    monkeypatch.setattr(pipe, "initial_policy", lambda: ReactiveController(cfg))
+    pipe._collect(False)
+    assert load_dataset(pipe.shared("dataset") / "data").scan_m.shape[1] == 8
+    pipe._represent(False)
+    enc = pipe.encoder()
+    assert enc.memory.scan_bins == 8 and enc.memory.ego_motion and enc.memory_features == "latent_past_scan"
 
 
 def test_refit_round_fine_tunes_every_fit_on_the_source_policys_flights(rt, tmp_path):

@@ -192,7 +192,7 @@ class ActorPolicy:
     def __call__(self, depth_m: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """Depth (N, H, W) metres and state (N, 14) -> actions (N, 4) in [-1, 1]."""
         no_reset = torch.zeros(depth_m.shape[0], dtype=torch.bool, device=depth_m.device)
-        feats = self.encoder(depth_m, no_reset)
+        feats = self.encoder(depth_m, no_reset, state)
         with torch.inference_mode():
             obs = assemble_observation(state.to(feats.device), feats)
             return self.actor(obs).clamp(-1.0, 1.0)

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from ..represent.encoder import FrozenEncoder, memory_readout
+from ..represent.memory import ego_inputs
 from ..represent.vae import normalize_depth
 from ..task.vec_env import assemble_observation
 from .actor import Actor
@@ -37,7 +38,8 @@ class ControllerGraph(nn.Module):
         feats = self.vae.encode_mu(x)
         out: tuple[torch.Tensor, ...] = ()
         if self.memory is not None:
-            h, (h_out, c_out) = self.memory.step(feats, (hc[0], hc[1]))
+            ego = ego_inputs(state) if self.memory.ego_motion else None
+            h, (h_out, c_out) = self.memory.step(feats, (hc[0], hc[1]), ego)
             feats = memory_readout(self.memory, self.memory_features, feats, h)
             out = (h_out, c_out)
         action = self.actor(assemble_observation(state, feats)).clamp(-1.0, 1.0)

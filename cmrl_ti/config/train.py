@@ -14,11 +14,12 @@ from dataclasses import dataclass, field
 from .base import check
 from .sim import PoleRowConfig
 
-MEMORY_FEATURES = ("hidden", "latent_past", "latent_now", "latent_both")
+MEMORY_FEATURES = ("hidden", "latent_past", "latent_now", "latent_both", "latent_past_scan")
 """What a memory encoder hands the actor (``train.memory_features``): ``hidden``, the LSTM state h_t (paper);
 ``latent_past``, ``[mu_t, z~_{t-T}]``, the current VAE mean and the LSTM head's prediction of the past latent;
 ``latent_now``, ``[mu_t, z~_t]``, the mean and the head's (memory-filtered) current latent; ``latent_both``,
-``[mu_t, z~_{t-T}, z~_t]``."""
+``[mu_t, z~_{t-T}, z~_t]``; ``latent_past_scan``, ``[mu_t, z~_{t-T}, scan~_t]``, with the scan head's range scan
+around the drone (needs a memory trained with ``represent.memory.scan_bins``)."""
 
 
 @dataclass(frozen=True, kw_only=True)

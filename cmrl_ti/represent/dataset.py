@@ -9,7 +9,9 @@ Layout of a dataset folder::
 Each shard holds, for T frames: ``raw_mm`` and ``ca_mm`` (T, H, W) uint16 depth in millimetres (0 = invalid, as
 real cameras report), ``state`` (T, 14) float32, ``action`` (T, 4) float32 (the action taken after the frame),
 ``done`` (T,) bool (last frame of its episode), ``episode`` (T,) int64, ``step`` (T,) int32 (index in its
-episode) and ``scene_seed`` (T,) int64. Frame t of an episode is what the camera saw before action t.
+episode) and ``scene_seed`` (T,) int64. Frame t of an episode is what the camera saw before action t. A dataset
+collected with ``scan_bins`` also holds ``scan_m`` (T, bins) float32: the ground-truth range scan around the
+drone at each frame (``sim/scan.py``), a target of the memory's optional scan head.
 
 Writes are atomic: a shard is written to a temporary name and renamed, and the manifest (rewritten the same
 way after every shard) lists only complete shards with their sha256, so a run killed at any moment leaves a
@@ -69,6 +71,8 @@ class DepthDataset:
     scene_seed: np.ndarray
     """Shape: (T,), int64."""
     manifest: dict[str, Any]
+    scan_m: np.ndarray | None = None
+    """Range scan around the drone at each frame (``sim/scan.py``), or None. Shape: (T, bins), float32 metres."""
 
     @property
     def frames(self) -> int:
@@ -98,8 +102,10 @@ class DatasetWriter:
         self._write_manifest()
 
     def add_episode(self, raw_m: np.ndarray, ca_m: np.ndarray, state: np.ndarray, action: np.ndarray,
-                    scene_seed: int) -> None:
-        """Queue one episode (T frames); flushes a shard when enough frames are buffered."""
+                    scene_seed: int, scan_m: np.ndarray | None = None) -> None:
+        """Queue one episode (T frames; ``scan_m`` (T, bins) or None, the same for every episode of a
+        dataset); flushes a shard when enough frames are buffered.
+        """
         t = len(raw_m)
         done = np.zeros(t, bool)
         done[-1] = True
@@ -107,7 +113,8 @@ class DatasetWriter:
                              "state": np.asarray(state, np.float32),
                              "action": np.asarray(action, np.float32), "done": done,
                              "episode": np.full(t, self._next_episode, np.int64),
-                             "step": np.arange(t, dtype=np.int32), "scene_seed": np.full(t, scene_seed, np.int64)})
+                             "step": np.arange(t, dtype=np.int32), "scene_seed": np.full(t, scene_seed, np.int64),
+                             **({} if scan_m is None else {"scan_m": np.asarray(scan_m, np.float32)})})
         self._next_episode += 1
         self._buffered += t
         if self._buffered >= self.frames_per_shard:
@@ -167,7 +174,7 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> DepthDataset:
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return DepthDataset(raw_m=depth_from_mm(cat["raw_mm"]), ca_m=depth_from_mm(cat["ca_mm"]), state=cat["state"],
                         action=cat["action"], done=cat["done"], episode=cat["episode"], step=cat["step"],
-                        scene_seed=cat["scene_seed"], manifest=manifest)
+                        scene_seed=cat["scene_seed"], manifest=manifest, scan_m=cat.get("scan_m"))
 
 
 EPISODE_KINDS = ("plain", "noisy", "yaw", "wall")
@@ -205,7 +212,8 @@ def _start_kind(world, env_ids: torch.Tensor, kinds: list[str], coverage) -> Non
 
 
 def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_steps: int | None = None,
-            progress: Callable[[int], None] | None = None, coverage=None, seed: int = 0) -> dict[str, Any]:
+            progress: Callable[[int], None] | None = None, coverage=None, seed: int = 0,
+            scan_bins: int = 0) -> dict[str, Any]:
     """Record ``episodes`` whole episodes from the parallel environments of ``world``.
 
     Exactly ``episodes`` episodes are started and every one is flown to its end (no new episode starts once
@@ -222,6 +230,8 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
         coverage: A ``CoverageConfig`` (the mix of episode kinds, :func:`episode_kinds`), or None: the
             policy's own flights only. The manifest (returned and written) counts the kinds under ``"kinds"``.
         seed: Seed of the kinds' order and of the action noise.
+        scan_bins: With a positive count, each frame also records the range scan around the drone
+            (:func:`cmrl_ti.sim.scan.world_scan_m` at the camera's range) as ``scan_m``.
     """
     from ..task import rollout
 
@@ -240,7 +250,8 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
     noisy = torch.tensor([k == "noisy" for k in env_kind], device=world.device)
     noise_std = float(coverage.action_noise_std) if coverage is not None else 0.0
     kind_counts = {k: 0 for k in EPISODE_KINDS}
-    buffers: list[dict[str, list]] = [{"raw": [], "ca": [], "state": [], "action": []} for _ in range(n)]
+    fields = ("raw", "ca", "state", "action", "scan")
+    buffers: list[dict[str, list]] = [{k: [] for k in fields} for _ in range(n)]
     recorded = 0
 
     def explore(actions: torch.Tensor) -> torch.Tensor:
@@ -250,6 +261,10 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
         return actions
 
     while recorded < episodes:
+        scan_np = None
+        if scan_bins > 0:  # the pose the frame below is rendered from (rollout.step renders before it moves)
+            from ..sim.scan import world_scan_m
+            scan_np = world_scan_m(world, bins=scan_bins, max_range_m=cfg.camera.max_range_m).cpu().numpy()
         st = rollout.step(world, policy, active=active, perturb=explore)
         raw_np, ca_np = st.depth_m.cpu().numpy(), ca(st.depth_m).cpu().numpy()
         st_np, act_np = st.state.cpu().numpy(), st.actions.detach().cpu().numpy()
@@ -259,6 +274,8 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
             b["ca"].append(ca_np[e].copy())
             b["state"].append(st_np[e].copy())
             b["action"].append(act_np[e].copy())
+            if scan_np is not None:
+                b["scan"].append(scan_np[e].copy())
         lengths = torch.tensor([len(b["raw"]) for b in buffers], device=world.device)
         ended = active & (rollout.classify(st.event, lengths >= limit) != rollout.FLYING)
         ids = ended.nonzero().flatten()
@@ -266,12 +283,12 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
             b = buffers[e]
             scene_seed = int(world.scenes.scenes[int(world.env_scene[e])].seed) if world.scenes.scenes else 0
             writer.add_episode(np.stack(b["raw"]), np.stack(b["ca"]), np.stack(b["state"]), np.stack(b["action"]),
-                               scene_seed)
+                               scene_seed, np.stack(b["scan"]) if scan_np is not None else None)
             recorded += 1
             kind_counts[env_kind[e]] += 1
             if progress is not None:
                 progress(1)
-            buffers[e] = {"raw": [], "ca": [], "state": [], "action": []}
+            buffers[e] = {k: [] for k in fields}
         if len(ids):
             restart = ids[: max(0, episodes - started)]
             new_kinds = kinds[started:started + len(restart)]

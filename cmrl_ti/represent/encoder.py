@@ -34,7 +34,7 @@ from ..config import CameraConfig
 from ..config.train import MEMORY_FEATURES
 from ..fileio import atomic_save, atomic_write_text, sha256_file
 from .checkpoint import content_hash
-from .memory import Memory, State, load_memory
+from .memory import Memory, State, ego_inputs, load_memory
 from .vae import VAE, load_vae, normalize_depth
 
 ENCODER_FORMAT = "cmrl-encoder/1"
@@ -53,17 +53,17 @@ VARIANTS: dict[str, tuple[str | None, bool]] = {
 def memory_readout(memory: Memory, mode: str, mu: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     """The actor's features from one LSTM step: ``mu`` (N, n_z) VAE means, ``h`` (N, hidden) the new hidden
     state. Shape: (N, hidden) for ``hidden``, (N, 2 n_z) for ``latent_past`` / ``latent_now``, (N, 3 n_z) for
-    ``latent_both``. Used by the encoder and the ONNX graph alike.
+    ``latent_both``, (N, 2 n_z + bins) for ``latent_past_scan``. Used by the encoder and the ONNX graph alike.
     """
     if mode == "hidden":
         return h
     first, last = _HEAD_BLOCKS[mode]  # the head's outputs are [z~_{t-T}, z~_t] (Memory.forward)
     rows = slice(first * memory.latent_dim, last * memory.latent_dim)
     z = torch.nn.functional.linear(h, memory.head.weight[rows], memory.head.bias[rows])
-    return torch.cat([mu, z], dim=-1)
+    return torch.cat([mu, z, memory.scan(h)] if mode.endswith("_scan") else [mu, z], dim=-1)
 
 
-_HEAD_BLOCKS = {"latent_past": (0, 1), "latent_now": (1, 2), "latent_both": (0, 2)}
+_HEAD_BLOCKS = {"latent_past": (0, 1), "latent_now": (1, 2), "latent_both": (0, 2), "latent_past_scan": (0, 1)}
 """Blocks of n_z rows of the LSTM head (0: z~_{t-T}, 1: z~_t) each ``latent_*`` readout computes, and only those
 (half the head's work for one latent)."""
 
@@ -73,7 +73,7 @@ def readout_dim(memory: Memory, mode: str) -> int:
     if mode == "hidden":
         return memory.hidden_dim
     first, last = _HEAD_BLOCKS[mode]
-    return memory.latent_dim * (1 + last - first)
+    return memory.latent_dim * (1 + last - first) + (memory.scan_bins if mode.endswith("_scan") else 0)
 
 
 def _state_dicts(vae: VAE, memory: Memory | None) -> dict[str, Any]:
@@ -108,6 +108,9 @@ class FrozenEncoder:
         if memory_features not in MEMORY_FEATURES or (memory is None and memory_features != "hidden"):
             raise ValueError(f"memory_features must be one of {', '.join(MEMORY_FEATURES)} (hidden without an "
                              f"LSTM), got {memory_features!r} for variant {variant!r}")
+        if memory_features.endswith("_scan") and not (memory is not None and memory.scan_bins):
+            raise ValueError(f"memory_features {memory_features!r} needs an LSTM trained with a scan head "
+                             "(represent.memory.scan_bins > 0)")
         self.device = torch.device(device)
         # channels_last: oneDNN's fast path for these small convolutions on CPU (same numbers either way).
         self.vae = vae.to(self.device, memory_format=torch.channels_last).eval().requires_grad_(False)
@@ -164,8 +167,9 @@ class FrozenEncoder:
                    device=device)
 
     # ------------------------------------------------------------------------------------------------------------------
-    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
-        """Features for ``depth_m`` Shape: (N, H, W) metres; ``reset`` (N,) bool marks episode starts.
+    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """Features for ``depth_m`` Shape: (N, H, W) metres; ``reset`` (N,) bool marks episode starts; ``state``
+        (N, 14), the step's ``s_t``, required by a memory that reads the ego-motion (ignored by others).
 
         Returns:
             Shape: (N, F), a normal (non-inference) tensor on the encoder's device.
@@ -188,8 +192,14 @@ class FrozenEncoder:
                     raise ValueError(f"the encoder holds state for {self._state[0].shape[1]} environments, got "
                                      f"{n}: call select(env_ids) when the batch shrinks, or reset_all()")
                 keep = (~reset.to(self.device)).to(mu.dtype).view(1, n, 1)
-                state = (self._state[0] * keep, self._state[1] * keep)
-                h, self._state = self.memory.step(mu, state)
+                hc = (self._state[0] * keep, self._state[1] * keep)
+                ego = None
+                if self.memory.ego_motion:
+                    if state is None or state.shape != (n, 14):
+                        raise ValueError(f"this encoder's memory reads the ego-motion: pass the ({n}, 14) state, "
+                                         f"got {None if state is None else tuple(state.shape)}")
+                    ego = ego_inputs(state.to(self.device))
+                h, self._state = self.memory.step(mu, hc, ego)
                 feats = memory_readout(self.memory, self.memory_features, mu, h)
         return feats.clone()  # outside inference mode: a normal tensor that autograd code may use
 
@@ -250,7 +260,9 @@ class FrozenEncoder:
                 "hidden_dim": None if self.memory is None else self.memory.hidden_dim,
                 "horizon_steps": self.horizon_steps, "feature_dim": self.feature_dim,
                 # recorded only away from the paper's choice, so that older encoders keep their content hash
-                **({} if self.memory_features == "hidden" else {"memory_features": self.memory_features})}
+                **({} if self.memory_features == "hidden" else {"memory_features": self.memory_features}),
+                **({"scan_bins": self.memory.scan_bins} if self.memory is not None and self.memory.scan_bins else {}),
+                **({"ego_motion": True} if self.memory is not None and self.memory.ego_motion else {})}
 
     def save(self, folder: str | Path) -> Path:
         """Write ``encoder.pt`` and ``encoder.json`` into ``folder`` (created); returns the folder."""
@@ -302,7 +314,8 @@ class FrozenEncoder:
         vae.load_state_dict(weights["vae"])
         memory = None
         if cfg["hidden_dim"] is not None:
-            memory = Memory(cfg["latent_dim"], cfg["hidden_dim"])
+            memory = Memory(cfg["latent_dim"], cfg["hidden_dim"], int(cfg.get("scan_bins", 0)),
+                            bool(cfg.get("ego_motion", False)))
             memory.load_state_dict(weights["memory"])
         return cls(vae, memory, variant=cfg["variant"], max_range_m=cfg["max_range_m"],
                    horizon_steps=cfg["horizon_steps"], memory_features=cfg.get("memory_features", "hidden"),

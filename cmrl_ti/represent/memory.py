@@ -6,6 +6,16 @@ by the frozen VAE decoder and compared with the corresponding (CA) target images
 release's head had a third, untrained "future" output; it is left out. At policy time only ``h_t`` is used,
 carried from step to step and zeroed at episode start (:meth:`Memory.step`).
 
+Optionally (``scan_bins > 0``, a departure from the paper) a second linear head maps ``h_t`` to the range scan
+around the drone (``sim/scan.py``, normalised by the camera range): what is beside and behind it now, most of
+which the 70-degree camera saw only earlier. It is trained next to the two reconstructions
+(:func:`scan_loss`) and read by the actor with the ``latent_past_scan`` features.
+
+Optionally (``ego_motion``, a departure from the paper) the LSTM also reads the drone's own motion at each
+step (:func:`ego_inputs`: horizontal velocity in the yaw frame and yaw rate, from the state ``s_t`` the actor
+gets anyway), so that it can carry what it saw into the current body frame (dead reckoning) instead of guessing
+the motion from the images.
+
 Optionally (``thin_weight > 0``, a departure from the paper's plain sum of squared errors) the pixels of thin
 near structures weigh more in that loss (:func:`thin_obstacle_mask`): a far 1 cm pole is a few pixels of a
 64 x 64 frame even after the CA inflation, so it barely moves the summed error of a frame.
@@ -29,6 +39,29 @@ MEMORY_FORMAT = "cmrl-memory/1"
 State = tuple[torch.Tensor, torch.Tensor]
 """LSTM state ``(h, c)``, each Shape: (1, N, hidden_dim) (the ``nn.LSTM`` layout)."""
 
+EGO_DIM = 3
+"""Inputs of :func:`ego_inputs`."""
+_EGO_SCALE = (4.0, 4.0, 0.6)
+"""m/s, m/s, rad/s: about the largest speeds the policies fly and the yaw-rate limit (inputs of order 1)."""
+
+
+def ego_inputs(state: torch.Tensor) -> torch.Tensor:
+    """The drone's own motion from ``s_t`` (``task/navigation.py:state_vector``, Shape: (..., 14)): forward and
+    leftward velocity in the yaw frame and the body yaw rate, each over :data:`_EGO_SCALE`. Shape: (..., 3).
+
+    Left-right mirroring negates the last two (:func:`mirror_ego`).
+    """
+    vel_w, yaw, rate = state[..., 5:7], state[..., 10], state[..., 13]
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    fwd = c * vel_w[..., 0] + s * vel_w[..., 1]
+    left = -s * vel_w[..., 0] + c * vel_w[..., 1]
+    return torch.stack([fwd / _EGO_SCALE[0], left / _EGO_SCALE[1], rate / _EGO_SCALE[2]], dim=-1)
+
+
+def mirror_ego(ego: torch.Tensor) -> torch.Tensor:
+    """:func:`ego_inputs` of the left-right mirrored flight. Shape: (..., 3)."""
+    return ego * torch.tensor([1.0, -1.0, -1.0], dtype=ego.dtype, device=ego.device)
+
 
 class Memory(nn.Module):
     """LSTM over VAE means with a past/current latent prediction head.
@@ -36,23 +69,43 @@ class Memory(nn.Module):
     Args:
         latent_dim: n_z, the VAE latent size (input size).
         hidden_dim: LSTM hidden units (paper: 256).
+        scan_bins: Rays of the optional scan head (0: none, the paper's memory).
+        ego_motion: Also read :func:`ego_inputs` at every step (False: the paper's VAE means only).
     """
 
-    def __init__(self, latent_dim: int = 64, hidden_dim: int = 256) -> None:
+    def __init__(self, latent_dim: int = 64, hidden_dim: int = 256, scan_bins: int = 0,
+                 ego_motion: bool = False) -> None:
         super().__init__()
-        if latent_dim < 1 or hidden_dim < 1:
-            raise ValueError(f"latent_dim and hidden_dim must be >= 1, got {latent_dim}, {hidden_dim}")
-        self.latent_dim, self.hidden_dim = latent_dim, hidden_dim
-        self.lstm = nn.LSTM(latent_dim, hidden_dim, num_layers=1, batch_first=True)
+        if latent_dim < 1 or hidden_dim < 1 or scan_bins < 0:
+            raise ValueError(f"latent_dim and hidden_dim must be >= 1 and scan_bins >= 0, got {latent_dim}, "
+                             f"{hidden_dim}, {scan_bins}")
+        self.latent_dim, self.hidden_dim, self.scan_bins = latent_dim, hidden_dim, scan_bins
+        self.ego_motion = bool(ego_motion)
+        self.lstm = nn.LSTM(latent_dim + (EGO_DIM if ego_motion else 0), hidden_dim, num_layers=1, batch_first=True)
         self.head = nn.Linear(hidden_dim, 2 * latent_dim)
+        self.scan_head = nn.Linear(hidden_dim, scan_bins) if scan_bins else None
 
-    def forward(self, mu_seq: torch.Tensor, state: State | None = None
+    def scan(self, h: torch.Tensor) -> torch.Tensor:
+        """Predicted range scan over ``max_range``, from hidden states ``h`` (..., hidden). Shape: (..., bins)."""
+        if self.scan_head is None:
+            raise ValueError("this memory has no scan head (scan_bins = 0)")
+        return self.scan_head(h)
+
+    def inputs(self, mu: torch.Tensor, ego: torch.Tensor | None) -> torch.Tensor:
+        """The LSTM's input: ``mu`` (..., n_z), with ``ego`` (..., 3) appended when the memory reads it."""
+        if self.ego_motion != (ego is not None):
+            raise ValueError("this memory reads the drone's ego-motion: pass the state" if self.ego_motion
+                             else "this memory reads VAE means only, got ego-motion inputs")
+        return mu if ego is None else torch.cat([mu, ego.to(mu.dtype)], dim=-1)
+
+    def forward(self, mu_seq: torch.Tensor, state: State | None = None, ego_seq: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, State]:
         """Run over a batch of sequences.
 
         Args:
             mu_seq: VAE means. Shape: (B, L, n_z).
             state: Initial ``(h, c)``, each (1, B, hidden); ``None`` starts from zeros.
+            ego_seq: :func:`ego_inputs` of each step, Shape: (B, L, 3), for a memory with ``ego_motion`` only.
 
         Returns:
             ``(h_seq (B, L, hidden), z_past (B, L, n_z), z_now (B, L, n_z), state)``: ``z_past[:, k]`` predicts
@@ -60,13 +113,17 @@ class Memory(nn.Module):
         """
         if mu_seq.dim() != 3 or mu_seq.shape[-1] != self.latent_dim:
             raise ValueError(f"mu_seq must have shape (B, L, {self.latent_dim}), got {tuple(mu_seq.shape)}")
-        h_seq, state = self.lstm(mu_seq, state)
+        h_seq, state = self.lstm(self.inputs(mu_seq, ego_seq), state)
         z_past, z_now = self.head(h_seq).split(self.latent_dim, dim=-1)
         return h_seq, z_past, z_now, state
 
-    def step(self, mu: torch.Tensor, state: State | None) -> tuple[torch.Tensor, State]:
-        """One online step. ``mu`` Shape: (N, n_z); returns ``h`` (N, hidden) and the new state."""
-        out, state = self.lstm(mu.unsqueeze(1), state)
+    def step(self, mu: torch.Tensor, state: State | None, ego: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, State]:
+        """One online step: ``mu`` Shape: (N, n_z), ``ego`` (N, 3) or None as in :meth:`inputs`.
+
+        Returns ``h`` (N, hidden) and the new state.
+        """
+        out, state = self.lstm(self.inputs(mu, ego).unsqueeze(1), state)
         return out.squeeze(1), state
 
     def zero_state(self, n: int, device: torch.device | str | None = None) -> State:
@@ -165,10 +222,24 @@ def memory_loss(decoder: Callable[[torch.Tensor], torch.Tensor], z_past: torch.T
     return past + now, past, now
 
 
+def scan_loss(scan_pred: torch.Tensor, scan_target: torch.Tensor, valid_mask: torch.Tensor) -> torch.Tensor:
+    """Squared error of the scan head summed over the rays, averaged over valid steps.
+
+    Shapes: ``scan_pred`` and ``scan_target`` (B, L, bins), in units of the camera range; ``valid_mask`` (B, L) bool.
+    """
+    if scan_pred.shape != scan_target.shape or scan_pred.shape[:2] != valid_mask.shape:
+        raise ValueError(f"scan prediction {tuple(scan_pred.shape)}, target {tuple(scan_target.shape)} and mask "
+                         f"{tuple(valid_mask.shape)} disagree")
+    b, L, bins = scan_pred.shape
+    return _masked_sse(scan_pred.reshape(b * L, bins), scan_target.reshape(b * L, bins),
+                       valid_mask.reshape(-1).to(scan_pred.dtype))
+
+
 def load_memory(path: str | Path, device: torch.device | str = "cpu") -> tuple[Memory, dict[str, Any]]:
     """Rebuild the LSTM memory from ``memory.pt``; returns ``(memory in eval mode, meta)``."""
     ckpt = read_checkpoint(path, MEMORY_FORMAT, "memory", device)
     meta = ckpt["meta"]
-    memory = Memory(meta["latent_dim"], meta["hidden_dim"])
+    memory = Memory(meta["latent_dim"], meta["hidden_dim"], int(meta.get("scan_bins", 0)),
+                    bool(meta.get("ego_motion", False)))
     memory.load_state_dict(ckpt["state_dict"])
     return memory.to(device).eval(), meta

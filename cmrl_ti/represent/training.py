@@ -38,7 +38,7 @@ from ..fileio import atomic_save, load_checkpoint, sha256_file
 from ..progress import progress_bar
 from .checkpoint import with_hash
 from .dataset import split_by_episode
-from .memory import MEMORY_FORMAT, Memory, memory_loss
+from .memory import MEMORY_FORMAT, Memory, ego_inputs, memory_loss, mirror_ego, scan_loss
 from .vae import VAE, VAE_FORMAT, load_vae, normalize_depth, vae_loss
 
 GRID_IMAGES = 8
@@ -445,58 +445,92 @@ def _encode_all(vae: VAE, depth: torch.Tensor, max_range_m: float, flip: bool, d
     return torch.cat(out).clone()  # clone: a normal tensor, usable outside inference mode
 
 
+@dataclass(frozen=True)
+class _MemoryExtras:
+    """Per-frame inputs and targets beyond the frames, each with its left-right mirror for the flip augmentation."""
+
+    scan: tuple[torch.Tensor, torch.Tensor] | None = None
+    """Scans over the camera range and their mirrors (:func:`~cmrl_ti.sim.scan.mirror_scan`). Shape: (N, bins)."""
+    scan_weight: float = 0.0
+    ego: tuple[torch.Tensor, torch.Tensor] | None = None
+    """:func:`~.memory.ego_inputs` of every frame and their mirrors. Shape: (N, 3)."""
+
+    @staticmethod
+    def pick(pair: tuple[torch.Tensor, torch.Tensor] | None, idx: torch.Tensor, flip: torch.Tensor | None,
+             device: torch.device) -> torch.Tensor | None:
+        """``pair[0][idx]``, or the mirrored ``pair[1][idx]`` in the sequences where ``flip`` (B,) is set."""
+        if pair is None:
+            return None
+        if flip is None:
+            return pair[0][idx].to(device)
+        return torch.where(flip[:, None, None], pair[1][idx], pair[0][idx]).to(device)
+
+
 def _memory_batch(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tensor, tgt: torch.Tensor,
                   now_idx: torch.Tensor, past_idx: torch.Tensor, past_valid: torch.Tensor, now_valid: torch.Tensor,
                   flip: torch.Tensor | None, max_range_m: float, device: torch.device, state=None,
-                  loss_kw: Mapping[str, Any] | None = None):
-    """Loss of one batch of sequences (index arrays Shape: (B, L)) from ``state``: ``(total, past, now, state)``.
+                  loss_kw: Mapping[str, Any] | None = None, extras: _MemoryExtras | None = None):
+    """Loss of one batch of sequences (index arrays Shape: (B, L)) from ``state``:
+    ``(total, past, now, scan_term, state)``.
 
-    ``loss_kw``: keyword options of :func:`memory_loss` (the thin-structure weighting).
+    ``loss_kw``: keyword options of :func:`memory_loss` (the thin-structure weighting). ``extras``: the LSTM's
+    ego-motion inputs and the scan head's targets; ``total`` adds ``scan_weight x scan_term`` (``scan_term`` 0
+    without a scan).
     """
+    extras = extras or _MemoryExtras()
     mu_seq = mu[now_idx] if flip is None else torch.where(flip.to(device)[:, None, None], mu_flip[now_idx], mu[now_idx])
-    _, z_past, z_now, state = model(mu_seq, state)
+    h_seq, z_past, z_now, state = model(mu_seq, state, _MemoryExtras.pick(extras.ego, now_idx, flip, device))
     t_now = _frames(tgt, now_idx, max_range_m, flip, device)
     t_past = _frames(tgt, past_idx, max_range_m, flip, device)
     total, past, now = memory_loss(vae.decode, z_past, z_now, t_past, t_now, past_valid.to(device),
                                    now_valid_mask=now_valid.to(device), **(loss_kw or {}))
-    return total, past, now, state
+    scan_term = torch.zeros((), device=total.device)
+    if extras.scan is not None:
+        target = _MemoryExtras.pick(extras.scan, now_idx, flip, device)
+        scan_term = scan_loss(model.scan(h_seq), target, now_valid.to(device))
+        total = total + extras.scan_weight * scan_term
+    return total, past, now, scan_term, state
 
 
 def _episode_pass(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tensor, tgt: torch.Tensor,
                   ch: dict[str, torch.Tensor], rows: torch.Tensor, flip: torch.Tensor | None, max_range_m: float,
                   device: torch.device, opt: torch.optim.Optimizer | None = None,
-                  loss_kw: Mapping[str, Any] | None = None) -> np.ndarray:
+                  loss_kw: Mapping[str, Any] | None = None, extras: _MemoryExtras | None = None) -> np.ndarray:
     """Run episodes ``rows`` of ``ch`` through their chunks in order, the LSTM state carried (detached between
     chunks: truncated BPTT); with ``opt``, one update per chunk. Returns the sums ``[past SSE, past steps,
-    now SSE, now steps]`` (frames summed over pixels, normalised units).
+    now SSE, now steps, scan SSE]`` (frames summed over pixels, scans over rays, normalised units; the scan's
+    steps are the current frame's).
     """
-    sums, state = np.zeros(4), None
+    sums, state = np.zeros(5), None
     for c in range(ch["now"].shape[1]):
         nv = ch["nv"][rows, c]
         if not bool(nv.any()):
             break
         pv = ch["pv"][rows, c] & nv
-        total, past, now, state = _memory_batch(model, vae, mu, mu_flip, tgt, ch["now"][rows, c], ch["past"][rows, c],
-                                                pv, nv, flip, max_range_m, device, state, loss_kw)
+        total, past, now, scan_term, state = _memory_batch(model, vae, mu, mu_flip, tgt, ch["now"][rows, c],
+                                                           ch["past"][rows, c], pv, nv, flip, max_range_m, device,
+                                                           state, loss_kw, extras)
         if opt is not None:
             opt.zero_grad(set_to_none=True)
             total.backward()
             opt.step()
         state = tuple(x.detach() for x in state)
         n_past, n_now = int(pv.sum()), int(nv.sum())
-        sums += np.array([past.item() * n_past, n_past, now.item() * n_now, n_now])
+        sums += np.array([past.item() * n_past, n_past, now.item() * n_now, n_now, scan_term.item() * n_now])
     return sums
 
 
-def _episode_losses(sums: np.ndarray) -> dict[str, float]:
-    past, now = float(sums[0] / max(sums[1], 1)), float(sums[2] / max(sums[3], 1))
-    return {"loss": past + now, "past": past, "now": now}
+def _episode_losses(sums: np.ndarray, scan_weight: float = 0.0) -> dict[str, float]:
+    """Per-frame losses from :func:`_episode_pass` sums; ``loss`` adds the weighted scan term."""
+    past, now, scan = (float(sums[i] / max(sums[n], 1)) for i, n in ((0, 1), (2, 3), (4, 3)))
+    return {"loss": past + now + scan_weight * scan, "past": past, "now": now, "scan": scan}
 
 
 def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, step: np.ndarray,
                  vae_path: str | Path, max_range_m: float, cfg: MemoryConfig, out_dir: str | Path, *,
                  device: torch.device | str = "cpu", seed: int = 0, progress: bool = True,
-                 val_fraction: float = 0.1, init_state_dict: dict[str, torch.Tensor] | None = None) -> dict[str, Any]:
+                 val_fraction: float = 0.1, init_state_dict: dict[str, torch.Tensor] | None = None,
+                 scan_m: np.ndarray | None = None, state: np.ndarray | None = None) -> dict[str, Any]:
     """Fit the LSTM memory on the frozen VAE: writes ``out_dir/memory.pt``.
 
     Every frame is encoded once to its VAE mean (and once mirrored, for the flip augmentation, applied to a
@@ -504,7 +538,9 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
     frozen decoder. Arguments as :func:`train_vae`, plus ``step`` (N,) (step of each frame within its episode)
     and ``vae_path`` (the ``vae.pt`` to build on; its resolution and range must match the data). Pass the
     VAE's ``val_fraction`` and ``seed`` to hold out the same episodes as the VAE did. ``init_state_dict``
-    starts from existing LSTM weights (fine-tuning).
+    starts from existing LSTM weights (fine-tuning; a scan head they lack starts fresh). ``scan_m`` (N, bins)
+    metres: the range scans the scan head learns (required when ``cfg.scan_bins`` > 0, and only then).
+    ``state`` (N, 14): each frame's ``s_t``, whose ego-motion a ``cfg.ego_motion`` LSTM reads (required then).
 
     Returns:
         Metrics: ``best_val_loss``, ``best_epoch``, ``val_past``, ``val_now`` (summed squared error per frame,
@@ -519,6 +555,23 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
     if (vmeta["height_px"], vmeta["width_px"]) != (h, w) or float(vmeta["max_range_m"]) != float(max_range_m):
         raise ValueError(f"{vae_path} was trained on {vmeta['width_px']}x{vmeta['height_px']} at "
                          f"{vmeta['max_range_m']} m; the data is {w}x{h} at {max_range_m} m")
+    if (scan_m is not None) != (cfg.scan_bins > 0) or (
+            scan_m is not None and scan_m.shape != (len(raw_m), cfg.scan_bins)):
+        raise ValueError(f"represent.memory.scan_bins = {cfg.scan_bins} needs one scan of that many rays per frame, "
+                         f"got {None if scan_m is None else tuple(scan_m.shape)} for {len(raw_m)} frames (a dataset "
+                         f"collected with scan_bins records them)")
+    if cfg.ego_motion and (state is None or state.shape != (len(raw_m), 14)):
+        raise ValueError(f"represent.memory.ego_motion needs the state of every frame, got "
+                         f"{None if state is None else tuple(state.shape)} for {len(raw_m)} frames")
+    scan = ego = None
+    if scan_m is not None:
+        from ..sim.scan import mirror_scan
+        now = torch.from_numpy(np.ascontiguousarray(scan_m, dtype=np.float32)) / float(max_range_m)
+        scan = (now, mirror_scan(now))
+    if cfg.ego_motion:
+        e = ego_inputs(torch.from_numpy(np.ascontiguousarray(state, dtype=np.float32)))
+        ego = (e, mirror_ego(e))
+    extras = _MemoryExtras(scan=scan, scan_weight=float(cfg.scan_weight), ego=ego)
     vae.requires_grad_(False)
     raw = torch.from_numpy(np.ascontiguousarray(raw_m, dtype=np.float32))
     tgt = torch.from_numpy(np.ascontiguousarray(target_m, dtype=np.float32))
@@ -539,55 +592,66 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
     path = out_dir / "memory.pt"
     meta = {"latent_dim": vae.latent_dim, "hidden_dim": cfg.hidden_dim, "horizon_steps": cfg.horizon_steps,
             "sequence_length": cfg.sequence_length, "carry_state": cfg.carry_state, "height_px": h, "width_px": w,
-            "max_range_m": float(max_range_m), "vae_sha256": sha256_file(vae_path), "vae_meta": vmeta}
+            "max_range_m": float(max_range_m), "vae_sha256": sha256_file(vae_path), "vae_meta": vmeta,
+            **({"scan_bins": cfg.scan_bins} if cfg.scan_bins else {}),
+            **({"ego_motion": True} if cfg.ego_motion else {})}
+
     def build() -> Memory:
-        model = Memory(vae.latent_dim, cfg.hidden_dim)
+        model = Memory(vae.latent_dim, cfg.hidden_dim, cfg.scan_bins, cfg.ego_motion)
         if init_state_dict is not None:
-            model.load_state_dict(init_state_dict)
+            missing, unexpected = model.load_state_dict(init_state_dict, strict=False)
+            if unexpected or any(not k.startswith("scan_head.") for k in missing):
+                raise ValueError(f"init_state_dict does not fit this memory: missing {missing}, "
+                                 f"unexpected {unexpected}")
         return model.to(device)
 
     def train_epoch(model: Memory, opt: torch.optim.Optimizer, gen: torch.Generator) -> dict[str, float]:
         if cfg.carry_state:  # truncated BPTT through whole episodes, batch_size episodes at a time
             perm = train_rows[torch.randperm(len(train_rows), generator=gen)]
-            sums = np.zeros(4)
+            sums = np.zeros(5)
             for i in range(0, len(perm), cfg.batch_size):
                 b = perm[i:i + cfg.batch_size]
                 flip = torch.rand(len(b), generator=gen) < 0.5  # a whole episode mirrored
-                sums += _episode_pass(model, vae, mu, mu_flip, tgt, ch, b, flip, max_range_m, device, opt, loss_kw)
-            return _episode_losses(sums)
+                sums += _episode_pass(model, vae, mu, mu_flip, tgt, ch, b, flip, max_range_m, device, opt, loss_kw,
+                                      extras)
+            return _episode_losses(sums, cfg.scan_weight if scan is not None else 0.0)
         perm = train_w[torch.randperm(len(train_w), generator=gen)]  # independent windows (the release's way)
-        wsums = np.zeros(3)
+        wsums = np.zeros(4)
         for i in range(0, len(perm), cfg.batch_size):
             b = perm[i:i + cfg.batch_size]
             flip = torch.rand(len(b), generator=gen) < 0.5
-            total, past, now, _ = _memory_batch(model, vae, mu, mu_flip, tgt, win["now"][b], win["past"][b],
-                                                win["pv"][b], win["nv"][b], flip, max_range_m, device,
-                                                loss_kw=loss_kw)
+            total, past, now, scan_term, _ = _memory_batch(
+                model, vae, mu, mu_flip, tgt, win["now"][b], win["past"][b], win["pv"][b], win["nv"][b], flip,
+                max_range_m, device, loss_kw=loss_kw, extras=extras)
             opt.zero_grad(set_to_none=True)
             total.backward()
             opt.step()
-            wsums += len(b) * np.array([total.item(), past.item(), now.item()])
-        return dict(zip(("loss", "past", "now"), (float(v) for v in wsums / len(perm))))
+            wsums += len(b) * np.array([total.item(), past.item(), now.item(), scan_term.item()])
+        return dict(zip(("loss", "past", "now", "scan"), (float(v) for v in wsums / len(perm))))
 
     def validate(model: Memory) -> dict[str, float]:
         # Held out as the policy runs it: whole episodes from their first step, the state carried throughout.
         with torch.inference_mode():
             vsums = sum((_episode_pass(model, vae, mu, mu_flip, tgt, ch, val_rows[i:i + cfg.batch_size], None,
-                                       max_range_m, device, loss_kw=loss_kw)
+                                       max_range_m, device, loss_kw=loss_kw, extras=extras)
                          for i in range(0, len(val_rows), cfg.batch_size)),
-                        np.zeros(4))
-        return _episode_losses(vsums)
+                        np.zeros(5))
+        return _episode_losses(vsums, cfg.scan_weight if scan is not None else 0.0)
 
     def save_best(model: Memory, val: dict, epoch: int) -> None:
         atomic_save(with_hash({"format": MEMORY_FORMAT, "state_dict": model.state_dict(), "meta": meta,
                                "config": to_dict(cfg), "metrics": {"val": val, "epoch": epoch}}, "memory"), path)
 
-    fit = _fit("LSTM", "memory", build, cfg, out_dir, _fit_key("memory", cfg, seed, raw_m, target_m, episode, step),
+    key_arrays = ((raw_m, target_m, episode, step) + (() if scan_m is None else (scan_m,))
+                  + (() if not cfg.ego_motion else (state,)))
+    fit = _fit("LSTM", "memory", build, cfg, out_dir, _fit_key("memory", cfg, seed, *key_arrays),
                seed=seed, device=device, progress=progress, t0=t0,
-               best={"loss": float("inf"), "epoch": -1, "past": float("nan"), "now": float("nan")},
+               best={"loss": float("inf"), "epoch": -1, "past": float("nan"), "now": float("nan"),
+                     "scan": float("nan")},
                train_epoch=train_epoch, validate=validate, save_best=save_best)
     best = fit.best
     return {"best_val_loss": best["loss"], "best_epoch": best["epoch"], "val_past": best["past"],
-            "val_now": best["now"], "epochs": fit.epochs, "wall_s": fit.wall_s, "stopped_by": fit.stopped_by,
+            "val_now": best["now"], **({"val_scan": best["scan"]} if scan is not None else {}),
+            "epochs": fit.epochs, "wall_s": fit.wall_s, "stopped_by": fit.stopped_by,
             "carry_state": cfg.carry_state, "train_episodes": len(train_rows), "val_episodes": len(val_rows),
             "train_windows": len(train_w), "path": str(path)}

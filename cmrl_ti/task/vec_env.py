@@ -7,7 +7,7 @@ marks truncations so PPO bootstraps them, and ``extras["log"]`` carries per-fini
 rsl-rl averages over an iteration (``Episode/<outcome>_rate`` for each of :data:`cmrl_ti.task.rollout.OUTCOMES`,
 and the mean speed).
 
-Depth features come from a pluggable extractor: ``features(depth_m, reset) -> (N, F)``, called once per step
+Depth features come from a pluggable extractor: ``features(depth_m, reset, state) -> (N, F)``, called once per step
 with the rendered depth and the mask of environments whose episode just restarted (so recurrent encoders can
 zero their state). :class:`NoFeatures` (state only) and :class:`FlatDepthFeatures` (normalised depth pixels)
 are provided here; the VAE / LSTM encoders plug into the same slot.
@@ -35,8 +35,10 @@ class FeatureExtractor(Protocol):
     feature_dim: int
     """F, the number of features per environment."""
 
-    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
-        """Features for ``depth_m`` of shape (N, H, W); ``reset`` (N,) bool. Returns shape (N, F)."""
+    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """Features for ``depth_m`` of shape (N, H, W); ``reset`` (N,) bool; ``state`` (N, 14) ``s_t`` of the same
+        step (an encoder whose memory reads the ego-motion needs it). Returns shape (N, F).
+        """
         ...
 
 
@@ -45,7 +47,7 @@ class NoFeatures:
 
     feature_dim = 0
 
-    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
+    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
         """(N, 0) features."""
         return depth_m.new_zeros((depth_m.shape[0], 0))
 
@@ -57,7 +59,7 @@ class FlatDepthFeatures:
         self.feature_dim = height_px * width_px
         self.max_range_m = max_range_m
 
-    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
+    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
         """(N, H * W) features in [0, 1] for in-range depth."""
         return depth_m.reshape(depth_m.shape[0], -1) / self.max_range_m
 
@@ -110,11 +112,11 @@ class MemorySwap:
             self.gain[fresh] = lo + (hi - lo) * torch.rand(k, device=device)
         return self.gain
 
-    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor) -> torch.Tensor:
+    def __call__(self, depth_m: torch.Tensor, reset: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
         """The encoder's (N, F) features, memory columns swapped in about ``p * N`` rows, held in ``hold * N``,
         then heard at each episode's gain (with ``gain_range``).
         """
-        feats = self.features(depth_m, reset)
+        feats = self.features(depth_m, reset, state)
         n = feats.shape[0]
         if self.columns is None or n < 2:
             return feats
@@ -185,8 +187,8 @@ class CmrlVecEnv(VecEnv):
     # ------------------------------------------------------------------------------------------------------------------
     def _observe(self, reset: torch.Tensor) -> TensorDict:
         depth = self.world.render()
-        feats = self.features(depth, reset)
         state = navigation.observation(self.world, self.sim_cfg.reward)
+        feats = self.features(depth, reset, state)
         obs = assemble_observation(state, feats)
         return TensorDict({"policy": obs, "critic": obs}, batch_size=[self.num_envs], device=self.device)
 

@@ -47,9 +47,14 @@ def finetune(data_dir: str | Path, policy_dir: str | Path, out_dir: str | Path, 
     target = ds.ca_m if enc.target == "ca" else ds.raw_m
     vcfg, mcfg = cfg.represent.vae, cfg.represent.memory
     vcfg = vcfg.finetuning(lr_scale, epochs)
+    scan_bins = enc.memory.scan_bins if enc.memory is not None else 0
+    if scan_bins and ds.scan_m is None:
+        raise ValueError(f"{policy_dir}'s memory has a scan head; {data_dir} records no range scans to fine-tune it "
+                         f"on (collect with scan_bins)")
     mcfg = dataclasses.replace(mcfg.finetuning(lr_scale, epochs),
                                hidden_dim=enc.memory.hidden_dim if enc.memory is not None else mcfg.hidden_dim,
-                               horizon_steps=enc.horizon_steps or mcfg.horizon_steps)
+                               horizon_steps=enc.horizon_steps or mcfg.horizon_steps, scan_bins=scan_bins,
+                               ego_motion=bool(enc.memory is not None and enc.memory.ego_motion))
     work = out_dir.parent / f".{out_dir.name}-work"
     shutil.rmtree(work, ignore_errors=True)
     try:
@@ -60,7 +65,8 @@ def finetune(data_dir: str | Path, policy_dir: str | Path, out_dir: str | Path, 
         if enc.memory is not None:
             mm = train_memory(ds.raw_m, target, ds.episode, ds.step, work / "vae" / "vae.pt", enc.max_range_m, mcfg,
                               work / "lstm", device=device, progress=progress,
-                              init_state_dict=enc.memory.state_dict())
+                              init_state_dict=enc.memory.state_dict(), scan_m=ds.scan_m if scan_bins else None,
+                              state=ds.state if mcfg.ego_motion else None)
         new = FrozenEncoder.from_checkpoints(work / "vae" / "vae.pt",
                                              work / "lstm" / "memory.pt" if enc.memory is not None else None,
                                              variant=enc.variant).with_memory_features(enc.memory_features)

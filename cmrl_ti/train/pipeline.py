@@ -56,7 +56,9 @@ STAGE_FILE = "stage.json"
 
 ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("represent", "memory", "thin_weight"): 0.0, ("represent", "memory", "thin_width_px"): 5,
-    ("represent", "memory", "thin_step"): 0.05, ("train", "memory_features"): "hidden",
+    ("represent", "memory", "thin_step"): 0.05, ("represent", "memory", "scan_bins"): 0,
+    ("represent", "memory", "scan_weight"): 50.0, ("represent", "memory", "ego_motion"): False,
+    ("train", "memory_features"): "hidden",
     ("train", "memory_swap"): 0.0, ("train", "memory_hold"): 0.0, ("reward", "approach_decel_mps2"): 0.0,
     ("reward", "approach_speed_mps"): 1.0, ("reward", "lambda_approach"): -0.01,
     ("train", "coverage", "pool"): "stage", ("train", "final_rows", "goal_fraction"): 0.0,
@@ -117,8 +119,9 @@ def stage_keys(cfg: Config) -> dict[str, str]:
         pool = (d["train"]["final_radius_range_m"], d["train"]["final_rows"])
         if "final_endpoint_clearance_m" in d["train"]:  # set: the final pool's endpoints move too
             pool += (d["train"]["final_endpoint_clearance_m"],)
+    scans = () if "scan_bins" not in d["represent"]["memory"] else (d["represent"]["memory"]["scan_bins"],)
     dataset = _hash("dataset", initial, d["train"]["collect_episodes"], d["train"]["collect_envs"],
-                    d["represent"]["ca"], d["train"]["coverage"], *pool)
+                    d["represent"]["ca"], d["train"]["coverage"], *pool, *scans)
     keys = {"initial": f"initial-{initial}", "dataset": f"dataset-{dataset}"}
     for target in ("ca", "raw"):
         vae = _hash("vae", target, dataset, d["represent"]["vae"])
@@ -128,7 +131,7 @@ def stage_keys(cfg: Config) -> dict[str, str]:
         source = _hash("source", refit["source"], run_config_hash(without_refit(cfg)))
         keys["source"] = f"source-{refit['source']}-{source}"
         data = _hash("refit-dataset", source, refit["episodes"], d["train"]["collect_envs"], d["represent"]["ca"],
-                     d["train"]["coverage"])
+                     d["train"]["coverage"], *scans)
         keys["refit-dataset"] = f"refit-dataset-{data}"
         for target in ("ca", "raw"):
             vae = _hash("vae-refit", keys[f"vae-{target}"], data, refit["lr_scale"])
@@ -417,7 +420,8 @@ class Pipeline:
             with progress_bar(self.progress) as bar:
                 task = bar.add_task(label, total=episodes, info="episodes")
                 manifest = collect(world, policy(), ca, episodes=episodes, writer=writer,
-                                   progress=lambda k: bar.advance(task, k), coverage=tc.coverage, seed=cfg.seed + 2)
+                                   progress=lambda k: bar.advance(task, k), coverage=tc.coverage, seed=cfg.seed + 2,
+                                   scan_bins=cfg.represent.memory.scan_bins)
             self.log(f"{name}: {manifest['episodes']} episodes, {manifest['frames']} frames, kinds "
                      f"{manifest['kinds']}")
             return _finish(folder, {"episodes": manifest["episodes"], "frames": manifest["frames"],
@@ -470,7 +474,9 @@ class Pipeline:
                     metrics = train_memory(ds.raw_m, target, ds.episode, ds.step, self.shared(names[0]) / "vae.pt",
                                            max_range, mcfg, folder, device=self.device,
                                            seed=cfg.seed, progress=self.progress,
-                                           val_fraction=cfg.represent.vae.val_fraction, init_state_dict=init)
+                                           val_fraction=cfg.represent.vae.val_fraction, init_state_dict=init,
+                                           scan_m=ds.scan_m if mcfg.scan_bins else None,
+                                           state=ds.state if mcfg.ego_motion else None)
                 metrics["wall_s"] = time.perf_counter() - t0
                 self.log(f"{name}: held-out loss {metrics['best_val_loss']:.2f} after {metrics['epochs']} epochs "
                          f"({metrics['wall_s'] / 60:.1f} min)")
