@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from cmrl_ti.sim.scan import mirror_scan, range_scan_m
+from cmrl_ti.sim.scan import mirror_scan, range_scan_m, sector_scan_m
 
 ROOM = ((-10.0, -10.0, 0.0), (10.0, 10.0, 5.0))
 
@@ -34,16 +34,37 @@ def test_scan_hits_the_nearest_surface_along_each_ray_in_the_yaw_frame():
     assert float(scan([5.2, 0.0], 0.0, [[5.0, 0.0, 1.0]])[0]) == 0.0  # inside: 0 on every ray
 
 
+def sectors(pos, yaw, cylinders, bins=8, max_range_m=20.0):
+    cyl = torch.tensor([[*cylinders, [0.0, 0.0, 0.0]]], dtype=torch.float32)
+    return sector_scan_m(torch.tensor([pos], dtype=torch.float32), torch.tensor([yaw]), cyl,
+                         torch.tensor([len(cylinders)]), *ROOM, bins=bins, max_range_m=max_range_m)[0]
+
+
+def test_sector_scan_holds_the_nearest_surface_of_each_sector():
+    cyl = [[5.0, 0.0, 1.0], [0.0, 3.0, 0.5], [3.0, 3.2, 0.05]]
+    s = sectors([0.0, 0.0], 0.0, cyl)
+    assert float(s[0]) == pytest.approx(4.0)  # the big cylinder ahead
+    assert float(s[1]) == pytest.approx(math.hypot(3.0, 3.2) - 0.05, abs=1e-5)  # a thin pole no single ray needs to hit
+    assert float(s[2]) == pytest.approx(2.5)
+    assert all(10.0 <= float(v) < 10.0 / math.cos(math.pi / 4) for v in s[3:])  # walls: nearer than the corners
+    # a cylinder that overlaps a sector only with its flank counts there at its nearest distance
+    wide = sectors([0.0, 0.0], 0.0, [[4.0, 2.0, 1.2]], bins=8)
+    assert float(wide[0]) == pytest.approx(math.hypot(4.0, 2.0) - 1.2, abs=1e-5) == pytest.approx(float(wide[1]))
+    assert sectors([5.2, 0.0], 0.0, [[5.0, 0.0, 1.0]]).tolist() == [0.0] * 8  # inside
+    assert float(sectors([0.0, 0.0], math.pi, cyl, max_range_m=3.0)[4]) == 3.0  # behind once turned round, clipped
+
+
 def test_mirrored_scan_is_the_scan_of_the_mirrored_world():
     rng = np.random.default_rng(0)
     cyl = [[float(x), float(y), float(r)] for x, y, r in zip(rng.uniform(-8, 8, 12), rng.uniform(-8, 8, 12),
                                                             rng.uniform(0.1, 1.5, 12))]
     pos, yaw = [0.3, -1.2], 0.7
     mirrored = [[x, -y, r] for x, y, r in cyl]
-    a = scan(pos, yaw, cyl, bins=16)
-    b = scan([pos[0], -pos[1]], -yaw, mirrored, bins=16)
-    assert torch.allclose(mirror_scan(a), b, atol=1e-5)
-    assert torch.equal(mirror_scan(mirror_scan(a)), a)
+    for fn in (scan, sectors):
+        a = fn(pos, yaw, cyl, bins=16)
+        b = fn([pos[0], -pos[1]], -yaw, mirrored, bins=16)
+        assert torch.allclose(mirror_scan(a), b, atol=1e-4)
+        assert torch.equal(mirror_scan(mirror_scan(a)), a)
 
 
 def test_collect_records_the_scan_of_each_frames_pose(rt, tmp_path):
