@@ -85,11 +85,11 @@ class MemoryConfig(FitConfig):
     thin_step: float = 0.05
     """Least depth step of the thin-structure mask, in units of the max range (0.05 = 0.5 m at 10 m)."""
     scan_bins: int = 0
-    """Rays of the scan head (a departure from the paper, off at 0): a second linear head on ``h_t`` learns the
+    """Sectors of the scan head (a departure from the paper, off at 0): a second linear head on ``h_t`` learns the
     range scan around the drone (``sim/scan.py``), which stage 2 then records for every frame. The actor reads
     it with ``train.memory_features: latent_past_scan``."""
     scan_weight: float = 50.0
-    """Weight of the scan head's squared error (summed over rays, in units of the camera range) in the loss."""
+    """Weight of the scan head's squared error (summed over the sectors, in units of the camera range) in the loss."""
     ego_motion: bool = False
     """The LSTM also reads the drone's horizontal velocity (yaw frame) and yaw rate at each step
     (``represent/memory.py:ego_inputs``; a departure from the paper, whose LSTM reads the VAE means only)."""

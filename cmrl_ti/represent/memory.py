@@ -69,7 +69,7 @@ class Memory(nn.Module):
     Args:
         latent_dim: n_z, the VAE latent size (input size).
         hidden_dim: LSTM hidden units (paper: 256).
-        scan_bins: Rays of the optional scan head (0: none, the paper's memory).
+        scan_bins: Sectors of the optional scan head (0: none, the paper's memory).
         ego_motion: Also read :func:`ego_inputs` at every step (False: the paper's VAE means only).
     """
 
@@ -223,7 +223,7 @@ def memory_loss(decoder: Callable[[torch.Tensor], torch.Tensor], z_past: torch.T
 
 
 def scan_loss(scan_pred: torch.Tensor, scan_target: torch.Tensor, valid_mask: torch.Tensor) -> torch.Tensor:
-    """Squared error of the scan head summed over the rays, averaged over valid steps.
+    """Squared error of the scan head summed over the sectors, averaged over valid steps.
 
     Shapes: ``scan_pred`` and ``scan_target`` (B, L, bins), in units of the camera range; ``valid_mask`` (B, L) bool.
     """

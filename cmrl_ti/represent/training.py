@@ -498,7 +498,7 @@ def _episode_pass(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tens
                   loss_kw: Mapping[str, Any] | None = None, extras: _MemoryExtras | None = None) -> np.ndarray:
     """Run episodes ``rows`` of ``ch`` through their chunks in order, the LSTM state carried (detached between
     chunks: truncated BPTT); with ``opt``, one update per chunk. Returns the sums ``[past SSE, past steps,
-    now SSE, now steps, scan SSE]`` (frames summed over pixels, scans over rays, normalised units; the scan's
+    now SSE, now steps, scan SSE]`` (frames summed over pixels, scans over sectors, normalised units; the scan's
     steps are the current frame's).
     """
     sums, state = np.zeros(5), None
@@ -557,7 +557,7 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
                          f"{vmeta['max_range_m']} m; the data is {w}x{h} at {max_range_m} m")
     if (scan_m is not None) != (cfg.scan_bins > 0) or (
             scan_m is not None and scan_m.shape != (len(raw_m), cfg.scan_bins)):
-        raise ValueError(f"represent.memory.scan_bins = {cfg.scan_bins} needs one scan of that many rays per frame, "
+        raise ValueError(f"represent.memory.scan_bins = {cfg.scan_bins} needs one scan of that many sectors per frame, "
                          f"got {None if scan_m is None else tuple(scan_m.shape)} for {len(raw_m)} frames (a dataset "
                          f"collected with scan_bins records them)")
     if cfg.ego_motion and (state is None or state.shape != (len(raw_m), 14)):
