@@ -233,6 +233,7 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
         scan_bins: With a positive count, each frame also records the range scan around the drone
             (:func:`cmrl_ti.sim.scan.world_scan_m` at the camera's range) as ``scan_m``.
     """
+    from ..sim.scan import world_scan_m
     from ..task import rollout
 
     cfg = world.cfg
@@ -263,7 +264,6 @@ def collect(world, policy, ca, *, episodes: int, writer: DatasetWriter, max_step
     while recorded < episodes:
         scan_np = None
         if scan_bins > 0:  # the pose the frame below is rendered from (rollout.step renders before it moves)
-            from ..sim.scan import world_scan_m
             scan_np = world_scan_m(world, bins=scan_bins, max_range_m=cfg.camera.max_range_m).cpu().numpy()
         st = rollout.step(world, policy, active=active, perturb=explore)
         raw_np, ca_np = st.depth_m.cpu().numpy(), ca(st.depth_m).cpu().numpy()

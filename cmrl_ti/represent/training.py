@@ -614,7 +614,7 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
                 flip = torch.rand(len(b), generator=gen) < 0.5  # a whole episode mirrored
                 sums += _episode_pass(model, vae, mu, mu_flip, tgt, ch, b, flip, max_range_m, device, opt, loss_kw,
                                       extras)
-            return _episode_losses(sums, cfg.scan_weight if scan is not None else 0.0)
+            return _episode_losses(sums, extras.scan_weight if scan is not None else 0.0)
         perm = train_w[torch.randperm(len(train_w), generator=gen)]  # independent windows (the release's way)
         wsums = np.zeros(4)
         for i in range(0, len(perm), cfg.batch_size):
@@ -636,7 +636,7 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
                                        max_range_m, device, loss_kw=loss_kw, extras=extras)
                          for i in range(0, len(val_rows), cfg.batch_size)),
                         np.zeros(5))
-        return _episode_losses(vsums, cfg.scan_weight if scan is not None else 0.0)
+        return _episode_losses(vsums, extras.scan_weight if scan is not None else 0.0)
 
     def save_best(model: Memory, val: dict, epoch: int) -> None:
         atomic_save(with_hash({"format": MEMORY_FORMAT, "state_dict": model.state_dict(), "meta": meta,
