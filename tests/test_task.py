@@ -78,6 +78,24 @@ def test_speed_term_is_zero_below_the_limit_and_log_distance_is_floored(rt):
     assert terms["distance"].item() == pytest.approx(-0.01 * math.log(rc.min_log_distance_m))
 
 
+def test_distance_floor_stops_paying_for_lingering_near_the_goal(rt):
+    from cmrl_ti.task import navigation
+
+    table1, floored = RewardConfig(), RewardConfig(distance_floor_m=1.0)
+    w = make_world()  # goal at (0, 29, 3)
+    for y, dz in ((28.5, 0.0), (29.0, 0.45), (28.2, 0.3)):  # inside 1 m, just outside the arrival sphere
+        w.pos_w[0] = torch.tensor([0.0, y, 3.0 + dz])
+        assert navigation.progress_terms(w, table1)["distance"].item() > 0  # Table 1 pays for hovering here
+        assert navigation.progress_terms(w, floored)["distance"].item() == 0.0
+    state_before = navigation.observation(w, table1)
+    assert torch.equal(navigation.observation(w, floored), state_before)  # the observation keeps its log
+    w.pos_w[0] = torch.tensor([3.0, 24.0, 3.0])  # farther than 1 m: Table 1 unchanged
+    assert (navigation.progress_terms(w, floored)["distance"].item()
+            == navigation.progress_terms(w, table1)["distance"].item() < 0)
+    with pytest.raises(ValueError, match="distance_floor_m"):
+        RewardConfig(distance_floor_m=0.0)
+
+
 def test_approach_envelope_penalises_only_speed_above_the_braking_curve(rt):
     from cmrl_ti.task import navigation
 

@@ -740,6 +740,9 @@ def test_settings_added_later_keep_old_hashes_at_their_default(tmp_path):
     assert "memory_hold" not in _hashed_settings(plain)["train"]
     assert _hashed_settings(held)["train"]["memory_hold"] == 0.15
     assert stage_keys(held) == stage_keys(plain)
+    floored = load_config(None, ["scene.pool_size=6", "reward.distance_floor_m=1.0"])  # E53's reward option
+    assert "distance_floor_m" not in _hashed_settings(plain)["reward"]
+    assert stage_keys(floored)["initial"] != stage_keys(plain)["initial"]  # stage 1 trains on the reward too
     Pipeline(legacy, "cmrl", tmp_path / "old", progress=False)._check_run_folder()
     with pytest.raises(ValueError, match="another configuration"):
         Pipeline(plain, "cmrl", tmp_path / "old", progress=False)._check_run_folder()

@@ -416,6 +416,13 @@ class RewardConfig:
     """Horizontal speed limit of the speed term."""
     min_log_distance_m: float = 0.05
     """log d_hor is evaluated at max(d_hor, this) so the reward stays finite at the goal."""
+    distance_floor_m: float | None = None
+    """Departure from Table 1 when set (None = off, the paper): the reward's distance term is evaluated at
+    ``max(d_hor, this)`` instead of ``max(d_hor, min_log_distance_m)``; the observation's ``log d_hor`` is not
+    changed. With ``lambda_d < 0``, Table 1's term is positive within 1 m of the goal (+0.007 per step at 0.5 m,
+    +0.03 at the 5 cm floor) and arrival pays 0 and ends the episode, so hovering just outside the 0.4 m arrival
+    sphere is worth more than arriving. A floor of 1 m makes the term <= 0 everywhere and changes nothing
+    farther out (E53 in ``docs/experiments.md``)."""
     approach_decel_mps2: float = 0.0
     """Departure from Table 1 when positive (0 = off, the paper): a braking envelope towards the goal. The extra
     term ``lambda_approach max(0, v_hor - v_cap) v_hor`` with ``v_cap = approach_speed_mps + sqrt(2 a d_hor)``
@@ -428,6 +435,8 @@ class RewardConfig:
     def __post_init__(self) -> None:
         check(self.v_max_mps > 0, "v_max_mps", "must be positive")
         check(self.min_log_distance_m > 0, "min_log_distance_m", "must be positive")
+        check(self.distance_floor_m is None or self.distance_floor_m > 0, "distance_floor_m",
+              "must be positive (or null: off)")
         check(self.approach_decel_mps2 >= 0, "approach_decel_mps2", "must be >= 0 (0 = off)")
         check(self.approach_speed_mps >= 0, "approach_speed_mps", "must be >= 0")
 

@@ -11,6 +11,9 @@ otherwise the dense progress reward
 ``lambda_d log d_hor + lambda_z |d_z| + lambda_v max(0, v_hor - v_max) v_hor + lambda_dir |d_norm - v_norm|_1
 + lambda_ang |omega_b| + lambda_lat (|v_y^B| + max(0, -v_x^B))``.
 
+``reward.distance_floor_m`` (off by default and in ``paper.yaml``) evaluates the distance term at
+``max(d_hor, floor)``: at 1 m the term is never positive, so lingering near the goal is not paid.
+
 ``reward.approach_decel_mps2 > 0`` adds a braking envelope, a departure from Table 1 (off by default and in
 ``paper.yaml``): ``lambda_approach max(0, v_hor - v_cap) v_hor`` with ``v_cap = approach_speed_mps +
 sqrt(2 approach_decel_mps2 d_hor)``, so that a policy slows down before the goal instead of passing it.
@@ -71,8 +74,11 @@ def progress_terms(world: World, reward: RewardConfig) -> dict[str, torch.Tensor
     v = world.vel_w
     v_hor = v[:, :2].norm(dim=-1)
     v_b = world.body_velocity()
+    log_d_hor = g["log_d_hor"]
+    if reward.distance_floor_m is not None:  # a departure: no pay for lingering near the goal
+        log_d_hor = torch.log(g["d_hor"].clamp_min(max(reward.distance_floor_m, reward.min_log_distance_m)))
     terms = {
-        "distance": reward.lambda_d * g["log_d_hor"],
+        "distance": reward.lambda_d * log_d_hor,
         "vertical": reward.lambda_z * g["d_z"].abs(),
         "speed": reward.lambda_v * (v_hor - reward.v_max_mps).clamp_min(0.0) * v_hor,
         "direction": reward.lambda_dir * (g["d_norm"] - _unit(v)).abs().sum(-1),

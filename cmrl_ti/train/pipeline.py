@@ -60,6 +60,7 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("represent", "memory", "scan_weight"): 50.0, ("represent", "memory", "ego_motion"): False,
     ("train", "memory_features"): "hidden",
     ("train", "memory_swap"): 0.0, ("train", "memory_hold"): 0.0, ("reward", "approach_decel_mps2"): 0.0,
+    ("reward", "distance_floor_m"): None,
     ("reward", "approach_speed_mps"): 1.0, ("reward", "lambda_approach"): -0.01,
     ("train", "coverage", "pool"): "stage", ("train", "final_rows", "goal_fraction"): 0.0,
     ("train", "final_rows", "goal_margin_m"): 3.0, ("train", "final_endpoint_clearance_m"): None,
