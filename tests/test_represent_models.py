@@ -196,6 +196,50 @@ class TestMemory:
         assert plain.item() == pytest.approx(img.pow(2).sum().item())
         assert heavy.item() - plain.item() == pytest.approx(4.0 * img[mask].pow(2).sum().item())
 
+    def test_latent_term_adds_weighted_mean_error(self):
+        """``latent_weight`` adds the latent squared error (summed over n_z, averaged over valid steps, the
+        past term masked like its image term); without ``mu_targets`` it is refused."""
+        decoder = (lambda z: torch.zeros(z.shape[0], 1, 2, 2))    # every image term 0
+        z_past = torch.tensor([[[1.0, 1.0], [2.0, 0.0]]])          # (B=1, L=2, n_z=2)
+        z_now = torch.zeros(1, 2, 2)
+        mu_past = torch.zeros(1, 2, 2)
+        mu_now = torch.tensor([[[0.0, 3.0], [1.0, 0.0]]])
+        t = torch.zeros(1, 2, 2, 2)
+        valid = torch.tensor([[False, True]])                       # step 0 has no past frame
+        total, past, now = memory_loss(decoder, z_past, z_now, t, t, valid, latent_weight=0.5,
+                                       mu_targets=(mu_past, mu_now))
+        assert past.item() == pytest.approx(0.5 * 4.0)              # only step 1: 2^2 + 0
+        assert now.item() == pytest.approx(0.5 * (9.0 + 1.0) / 2)
+        assert total.item() == pytest.approx(past.item() + now.item())
+        assert memory_loss(decoder, z_past, z_now, t, t, valid)[0].item() == 0.0
+        with pytest.raises(ValueError, match="mu_targets"):
+            memory_loss(decoder, z_past, z_now, t, t, valid, latent_weight=1.0)
+
+    def test_latent_term_reaches_the_batch_loss(self):
+        """With ``latent_weight``, a training batch adds the weighted squared error of the LSTM's latents against
+        the VAE means of the frames at t - T (masked) and t, mirrored with the sequence."""
+        from cmrl_ti.represent.training import _memory_batch
+
+        torch.manual_seed(0)
+        vae = VAE(32, 32, latent_dim=4).eval().requires_grad_(False)
+        model = Memory(4, 8)
+        depth = torch.rand(6, 32, 32) * 10
+        with torch.no_grad():
+            mu = vae.encode_mu(normalize_depth(depth, 10.0)[:, None])
+            mu_flip = vae.encode_mu(normalize_depth(depth, 10.0).flip(-1)[:, None])
+        now_idx, past_idx = torch.tensor([[2, 3, 4, 5]]), torch.tensor([[0, 0, 0, 1]])
+        pv, nv = torch.tensor([[False, False, False, True]]), torch.ones(1, 4, dtype=torch.bool)
+        for flip in (torch.tensor([False]), torch.tensor([True])):
+            args = (model, vae, mu, mu_flip, depth, now_idx, past_idx, pv, nv, flip, 10.0, torch.device("cpu"))
+            base = _memory_batch(*args, loss_kw={"latent_weight": 0.0})
+            heavy = _memory_batch(*args, loss_kw={"latent_weight": 2.0})
+            m = mu_flip if bool(flip) else mu
+            _, z_past, z_now, _ = model(m[now_idx])
+            want_past = 2.0 * (z_past[0, 3] - m[1]).pow(2).sum()
+            want_now = 2.0 * (z_now[0] - m[now_idx[0]]).pow(2).sum(-1).mean()
+            assert (heavy[1] - base[1]).item() == pytest.approx(want_past.item(), rel=1e-3)
+            assert (heavy[2] - base[2]).item() == pytest.approx(want_now.item(), rel=1e-3)
+
     def test_unfrozen_decoder_refused(self):
         vae = VAE(32, 32, latent_dim=4)
         z = torch.zeros(1, 1, 4)

@@ -90,6 +90,11 @@ class MemoryConfig(FitConfig):
     it with ``train.memory_features: latent_past_scan``."""
     scan_weight: float = 50.0
     """Weight of the scan head's squared error (summed over the sectors, in units of the camera range) in the loss."""
+    latent_weight: float = 0.0
+    """Weight of a latent-space term in the LSTM's loss (a departure from the paper, off at 0): the squared error
+    of ``z~_{t-T}`` and ``z~_t`` against the VAE means of those frames, summed over the latent, next to the two
+    image terms (``represent/memory.py:memory_loss``). The image loss alone leaves ``z~_{t-T}`` off the VAE's
+    means (E20, E24), and the actor reads it beside ``mu_t``."""
     ego_motion: bool = False
     """The LSTM also reads the drone's horizontal velocity (yaw frame) and yaw rate at each step
     (``represent/memory.py:ego_inputs``; a departure from the paper, whose LSTM reads the VAE means only)."""
@@ -100,6 +105,7 @@ class MemoryConfig(FitConfig):
         check(self.scan_bins >= 0, "scan_bins", "must be >= 0")
         check(self.scan_weight >= 0, "scan_weight", "must be >= 0")
         check(self.thin_weight >= 0, "thin_weight", "must be >= 0")
+        check(self.latent_weight >= 0, "latent_weight", "must be >= 0")
         check(self.thin_width_px >= 1 and self.thin_width_px % 2 == 1, "thin_width_px", "must be a positive odd number")
         check(self.thin_step >= 0, "thin_step", "must be >= 0")
         check(self.horizon_steps >= 1, "horizon_steps", "must be >= 1")

@@ -176,7 +176,9 @@ def _masked_sse(x_hat: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
 def memory_loss(decoder: Callable[[torch.Tensor], torch.Tensor], z_past: torch.Tensor, z_now: torch.Tensor,
                 target_past: torch.Tensor, target_now: torch.Tensor, past_valid_mask: torch.Tensor, *,
                 now_valid_mask: torch.Tensor | None = None, thin_weight: float = 0.0, thin_width_px: int = 5,
-                thin_step: float = 0.05) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                thin_step: float = 0.05, latent_weight: float = 0.0,
+                mu_targets: tuple[torch.Tensor, torch.Tensor] | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """L_LSTM = SSE(I_t, I^_t) + SSE(I_{t-T}, I^_{t-T}) (paper eq. for L_LSTM), with the past term masked.
 
     Both predicted latents are decoded by ``decoder`` (the VAE's ``decode``), whose parameters must be frozen:
@@ -196,6 +198,11 @@ def memory_loss(decoder: Callable[[torch.Tensor], torch.Tensor], z_past: torch.T
         thin_weight: Extra weight of the target's thin-structure pixels (:func:`thin_obstacle_mask` with
             ``thin_width_px``, ``thin_step``): each such pixel's squared error counts ``1 + thin_weight`` times.
             0 (the default) is the paper's loss.
+        latent_weight: Weight of a latent-space term (a departure from the paper, off at 0): each step's
+            squared error between the predicted latents and the VAE means ``mu_targets`` = ``(mu_past, mu_now)``
+            (each (B, L, n_z), the frames at t - T and t), summed over the n_z values, is added to its image
+            term times this weight, so that ``z~_{t-T}`` lies on the VAE mean of the past frame and not only
+            decodes near it.
 
     Returns:
         ``(total, past_term, now_term)``, scalars; ``total = past_term + now_term``.
@@ -217,8 +224,14 @@ def memory_loss(decoder: Callable[[torch.Tensor], torch.Tensor], z_past: torch.T
     if thin_weight > 0:
         w_past, w_now = (1.0 + thin_weight * thin_obstacle_mask(t, thin_width_px, thin_step).to(x_hat.dtype)
                          for t in (t_past, t_now))
-    past = _masked_sse(x_hat[0], t_past, (past_valid_mask & now_mask).reshape(-1).to(x_hat.dtype), w_past)
-    now = _masked_sse(x_hat[1], t_now, now_mask.reshape(-1).to(x_hat.dtype), w_now)
+    past_m, now_m = (past_valid_mask & now_mask).reshape(-1).to(x_hat.dtype), now_mask.reshape(-1).to(x_hat.dtype)
+    past = _masked_sse(x_hat[0], t_past, past_m, w_past)
+    now = _masked_sse(x_hat[1], t_now, now_m, w_now)
+    if latent_weight > 0:
+        if mu_targets is None or any(m.shape != z_now.shape for m in mu_targets):
+            raise ValueError(f"latent_weight needs mu_targets (mu_past, mu_now) of shape {tuple(z_now.shape)}")
+        past = past + latent_weight * _masked_sse(z_past.reshape(b * L, nz), mu_targets[0].reshape(b * L, nz), past_m)
+        now = now + latent_weight * _masked_sse(z_now.reshape(b * L, nz), mu_targets[1].reshape(b * L, nz), now_m)
     return past + now, past, now
 
 

@@ -482,8 +482,13 @@ def _memory_batch(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tens
     h_seq, z_past, z_now, state = model(mu_seq, state, _MemoryExtras.pick(extras.ego, now_idx, flip, device))
     t_now = _frames(tgt, now_idx, max_range_m, flip, device)
     t_past = _frames(tgt, past_idx, max_range_m, flip, device)
+    kw = dict(loss_kw or {})
+    if kw.get("latent_weight", 0.0) > 0:
+        mu_past = mu[past_idx] if flip is None else torch.where(flip.to(device)[:, None, None], mu_flip[past_idx],
+                                                                mu[past_idx])
+        kw["mu_targets"] = (mu_past, mu_seq)
     total, past, now = memory_loss(vae.decode, z_past, z_now, t_past, t_now, past_valid.to(device),
-                                   now_valid_mask=now_valid.to(device), **(loss_kw or {}))
+                                   now_valid_mask=now_valid.to(device), **kw)
     scan_term = torch.zeros((), device=total.device)
     if extras.scan is not None:
         target = _MemoryExtras.pick(extras.scan, now_idx, flip, device)
@@ -588,7 +593,8 @@ def train_memory(raw_m: np.ndarray, target_m: np.ndarray, episode: np.ndarray, s
         win = {"now": torch.from_numpy(windows.now_idx), "past": torch.from_numpy(windows.past_idx),
                "pv": torch.from_numpy(windows.past_valid), "nv": torch.from_numpy(windows.now_valid)}
         train_w = _idx(windows.episode, train_ep)
-    loss_kw = {"thin_weight": cfg.thin_weight, "thin_width_px": cfg.thin_width_px, "thin_step": cfg.thin_step}
+    loss_kw = {"thin_weight": cfg.thin_weight, "thin_width_px": cfg.thin_width_px, "thin_step": cfg.thin_step,
+               "latent_weight": cfg.latent_weight}
     path = out_dir / "memory.pt"
     meta = {"latent_dim": vae.latent_dim, "hidden_dim": cfg.hidden_dim, "horizon_steps": cfg.horizon_steps,
             "sequence_length": cfg.sequence_length, "carry_state": cfg.carry_state, "height_px": h, "width_px": w,

@@ -58,6 +58,7 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("represent", "memory", "thin_weight"): 0.0, ("represent", "memory", "thin_width_px"): 5,
     ("represent", "memory", "thin_step"): 0.05, ("represent", "memory", "scan_bins"): 0,
     ("represent", "memory", "scan_weight"): 50.0, ("represent", "memory", "ego_motion"): False,
+    ("represent", "memory", "latent_weight"): 0.0,
     ("train", "memory_features"): "hidden",
     ("train", "memory_swap"): 0.0, ("train", "memory_hold"): 0.0, ("reward", "approach_decel_mps2"): 0.0,
     ("reward", "distance_floor_m"): None,
