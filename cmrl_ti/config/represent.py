@@ -94,7 +94,8 @@ class MemoryConfig(FitConfig):
     """Weight of a latent-space term in the LSTM's loss (a departure from the paper, off at 0): the squared error
     of ``z~_{t-T}`` and ``z~_t`` against the VAE means of those frames, summed over the latent, next to the two
     image terms (``represent/memory.py:memory_loss``). The image loss alone leaves ``z~_{t-T}`` off the VAE's
-    means (E20, E24), and the actor reads it beside ``mu_t``."""
+    means (E24: error 0.33 against the past frame's mean, 0.05 with weight 1 in E56), and the actor reads it
+    beside ``mu_t``."""
     ego_motion: bool = False
     """The LSTM also reads the drone's horizontal velocity (yaw frame) and yaw rate at each step
     (``represent/memory.py:ego_inputs``; a departure from the paper, whose LSTM reads the VAE means only)."""

@@ -478,15 +478,17 @@ def _memory_batch(model: Memory, vae: VAE, mu: torch.Tensor, mu_flip: torch.Tens
     without a scan).
     """
     extras = extras or _MemoryExtras()
-    mu_seq = mu[now_idx] if flip is None else torch.where(flip.to(device)[:, None, None], mu_flip[now_idx], mu[now_idx])
+
+    def means(idx: torch.Tensor) -> torch.Tensor:  # VAE means of frames idx (B, L), mirrored where flip is set
+        return mu[idx] if flip is None else torch.where(flip.to(device)[:, None, None], mu_flip[idx], mu[idx])
+
+    mu_seq = means(now_idx)
     h_seq, z_past, z_now, state = model(mu_seq, state, _MemoryExtras.pick(extras.ego, now_idx, flip, device))
     t_now = _frames(tgt, now_idx, max_range_m, flip, device)
     t_past = _frames(tgt, past_idx, max_range_m, flip, device)
     kw = dict(loss_kw or {})
     if kw.get("latent_weight", 0.0) > 0:
-        mu_past = mu[past_idx] if flip is None else torch.where(flip.to(device)[:, None, None], mu_flip[past_idx],
-                                                                mu[past_idx])
-        kw["mu_targets"] = (mu_past, mu_seq)
+        kw["mu_targets"] = (means(past_idx), mu_seq)
     total, past, now = memory_loss(vae.decode, z_past, z_now, t_past, t_now, past_valid.to(device),
                                    now_valid_mask=now_valid.to(device), **kw)
     scan_term = torch.zeros((), device=total.device)
