@@ -104,6 +104,6 @@ def test_paper_configuration_undoes_every_departure():
     assert paper.train.coverage.noisy_fraction == paper.train.coverage.wall_fraction == 0.0
     assert paper.represent.memory.carry_state is False
     assert default.train.final_rows.fraction > 0 and paper.train.final_rows.fraction == 0
-    assert (default.train.memory_features, paper.train.memory_features) == ("latent_past", "hidden")
+    assert (default.train.memory_features, paper.train.memory_features) == ("latent_now", "hidden")
     assert default.train.memory_swap > 0 and paper.train.memory_swap == 0
     assert len(default.train.calibrate.gains) > 1 and paper.train.calibrate.gains == (1.0,)

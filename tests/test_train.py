@@ -375,7 +375,7 @@ def test_calibrate_stage_flies_each_gain_and_exports_the_chosen_one(cmrl_run):
     assert read_manifest(root / "policies" / "cmrl")["calibration"]["gain"] == cal["gain"]
     trained_mem, trained_rest, cols = _memory_weights(pipe.out_dir)
     exported_mem, exported_rest, _ = _memory_weights(root / "policies" / "cmrl")
-    assert cols.stop - cols.start == 8  # latent_past: the head's 8 latents after mu_t
+    assert cols.stop - cols.start == 8  # latent_now: the head's 8 latents after mu_t
     assert torch.equal(exported_mem, trained_mem) and torch.equal(exported_rest, trained_rest)  # gain 1
 
 
@@ -730,7 +730,7 @@ def test_settings_added_later_keep_old_hashes_at_their_default(tmp_path):
     # A changed default: the earlier behaviour keeps the old hash, the new default gets a new run folder.
     legacy = load_config(None, ["scene.pool_size=6", "train.memory_features=hidden"])
     assert "memory_features" not in _hashed_settings(legacy)["train"]
-    assert _hashed_settings(plain)["train"]["memory_features"] == "latent_past"
+    assert _hashed_settings(plain)["train"]["memory_features"] == "latent_now"
     assert stage_keys(legacy) == stage_keys(plain)  # an actor-side choice: every shared stage is reused
     unswapped = load_config(None, ["scene.pool_size=6", "train.memory_swap=0.0"])  # the default before E22
     assert "memory_swap" not in _hashed_settings(unswapped)["train"]

@@ -259,12 +259,16 @@ class TrainConfig:
     at 0.25 and 0.1 it cost both variants at extra-large (E45-E47 in ``docs/experiments.md``)."""
     eval_seed: int = 10_000
     """Added to the run seed for the periodic evaluations' layouts (never the training pool's)."""
-    memory_features: str = "latent_past"
-    """What the memory variants' actor sees of the LSTM: ``latent_past``, the current VAE mean next to the
-    LSTM head's prediction of the latent T steps ago, ``[state, mu_t, z~_{t-T}]`` (both read from the same LSTM
-    step), or ``hidden``, the raw hidden state h_t (the paper's ``[state, h]``, ``paper.yaml``). Departure from
-    the paper, measured in ``docs/experiments.md`` (E20): with the 256 raw units the final stage learns two to
-    three times slower and CMRL flies extra-large 0.01-0.04 worse. VanillaRL and CaRL ignore it."""
+    memory_features: str = "latent_now"
+    """What the memory variants' actor sees of the LSTM: ``latent_now``, the current VAE mean next to the
+    LSTM head's memory-filtered estimate of the current latent, ``[state, mu_t, z~_t]``; ``latent_past``, the
+    head's prediction of the latent T steps ago in its place, ``[state, mu_t, z~_{t-T}]`` (both read from the
+    same LSTM step); or ``hidden``, the raw hidden state h_t (the paper's ``[state, h]``, ``paper.yaml``). Both
+    departures from the paper are measured in ``docs/experiments.md``: with the 256 raw units the final stage
+    learns two to three times slower and CMRL flies extra-large 0.01-0.04 worse (E20); over five paired PPO
+    seeds ``latent_now`` fails at extra-large 110 times in 16,000 against ``latent_past``'s 249 (lower on every
+    seed, paired t p 0.04), and at ultra-small 345 against 294 (p 0.53, within the seeds' spread; E57, E59,
+    E60). VanillaRL and CaRL ignore it."""
     memory_swap: float = 0.3
     """Final stage only: probability that, in one step, an environment's LSTM features are another training
     environment's (:class:`~cmrl_ti.task.vec_env.MemorySwap`; ``mu_t`` stays its own), so that the actor learns

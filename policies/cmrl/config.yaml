@@ -7,6 +7,14 @@ scene:
   pool_size: 128
   max_attempts: 50
   randomize_endpoints: true
+  stall_start:
+    fraction: 0.0
+    standoff_range_m:
+    - 1.0
+    - 2.5
+    goal_range_m:
+    - 2.5
+    - 8.0
 arena:
   room_min_m:
   - -10.0
@@ -84,6 +92,7 @@ reward:
   lambda_lat: -0.0005
   v_max_mps: 3.0
   min_log_distance_m: 0.05
+  distance_floor_m: null
   approach_decel_mps2: 0.0
   approach_speed_mps: 1.0
   lambda_approach: -0.01
@@ -119,6 +128,10 @@ represent:
     thin_weight: 0.0
     thin_width_px: 5
     thin_step: 0.05
+    scan_bins: 0
+    scan_weight: 50.0
+    latent_weight: 0.0
+    ego_motion: false
 train:
   ppo:
     actor_hidden_dims:
@@ -159,6 +172,7 @@ train:
     wall_band_m:
     - 7.5
     - 9.3
+    pool: stage
   final:
     max_iterations: 500
     stop_success: null
@@ -178,10 +192,15 @@ train:
     - 0.05
     - 0.2
     min_poles: 3
+    goal_fraction: 0.0
+    goal_margin_m: 3.0
+  final_endpoint_clearance_m: null
+  final_stall_start: null
   eval_seed: 10000
-  memory_features: latent_past
+  memory_features: latent_now
   memory_swap: 0.3
   memory_hold: 0.0
+  memory_gain_range: null
   calibrate:
     gains:
     - 1.0
@@ -193,6 +212,10 @@ train:
     flights: 250
     seed: 20000
     z: 2.0
+  refit:
+    source: null
+    episodes: 600
+    lr_scale: 0.3
   eval_protocol: validation
 deploy:
   max_speed_mps: 4.0
