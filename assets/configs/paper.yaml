@@ -8,7 +8,7 @@ train:
   final_radius_range_m: null    # the final stage flies the same pool as stage 1 (defaults: 1.6-4.0 m)
   final_rows:                   # no rows of poles in the final pool (defaults: 30 % of the cylinders in half the scenes)
     fraction: 0.0
-  memory_features: hidden       # the memory variants' actor sees h_t (defaults: [mu_t, z~_{t-T}], E20)
+  memory_features: hidden       # the memory variants' actor sees h_t (defaults: [mu_t, z~_t], E20, E60)
   memory_swap: 0.0              # the final stage sees only its own memories (defaults: 30 % swapped, E22)
   calibrate:                    # the actor hears its memory as trained (defaults: a gain chosen, E28)
     gains: [1.0]
