@@ -46,6 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "sensor stress test: with point, a pole thinner than a pixel shows in some frames only); "
                         "default: the configuration's, which each policy must match")
     p.add_argument("--out", help="output folder, e.g. results/NAME")
+    p.add_argument("--plan-only", action="store_true",
+                   help="only build the protocol's flight plan into --plan-cache (or find it there) and print its "
+                        "key; flies nothing, needs no --policy or --out (e.g. ahead of several evaluations)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (results and tables only)")
     p.set_defaults(func=run)
     esub = p.add_subparsers(dest="eval_command", required=False, metavar="[repr|compare]")
@@ -100,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
     from cmrl_ti.sim.plans import plan_for_scene
     from cmrl_ti.sim.scene import Scene
 
+    if args.plan_only:
+        return run_plan_only(args)
     if not args.policy or not args.out:
         raise CommandError("cmrl eval needs --policy and --out (or the subcommand: cmrl eval repr ...)")
     for name, value in (("--flights", args.flights), ("--repetitions", args.repetitions),
@@ -148,6 +153,39 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(summary))
     print(f"\n{plan.size} flights x {len(args.policy)} policies in {timing['wall_s']:.1f} s -> "
           + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def run_plan_only(args: argparse.Namespace) -> int:
+    """``--plan-only``: build the named protocol's plan into the plan cache (a no-op when it is there)."""
+    from rich.console import Console
+
+    from cmrl_ti import runtime
+    from cmrl_ti.evaluate.plan_cache import cached_plan, default_cache_dir, plan_key
+    from cmrl_ti.evaluate.protocol import build_plan, make_protocol, parse_presets
+
+    if args.scene or args.protocol == "single-obstacle":
+        raise CommandError("--plan-only builds a named protocol's plan (quick, full, training, validation); "
+                           "a --scene or the single-obstacle protocol has nothing to cache")
+    if args.plan_cache == "off":
+        raise CommandError("--plan-only writes into the plan cache: give --plan-cache DIR, not 'off'")
+    for name, value in (("--flights", args.flights), ("--repetitions", args.repetitions)):
+        if value is not None and value < 1:
+            raise CommandError(f"{name} must be >= 1, got {value}")
+    cfg = build_config(args)
+    spec = make_protocol(args.protocol, parse_presets(args.envs), args.seed, repetitions=args.repetitions,
+                         flights=args.flights)
+    cache = output_dir(args.plan_cache or default_cache_dir(), "--plan-cache")
+    runtime.init(args.device, cpu_threads=args.threads)
+    t0 = time.perf_counter()
+    with progress_bar(not args.no_progress, console=Console(stderr=True), info=False) as bar:
+        task = bar.add_task("layouts and shortest paths", total=None)
+        plan = cached_plan(spec, cfg, cache, lambda: build_plan(
+            spec, cfg, progress=lambda done, total: bar.update(task, completed=done, total=total)))
+    state = "found in the cache" if plan.timing_s.get("plan_cached") else "built"
+    print(f"plan {plan_key(spec, cfg)} ({args.protocol}, {', '.join(spec.presets)}, seed {args.seed}): "
+          f"{plan.size} flights in {len(plan.scenes)} layouts, {state} in {time.perf_counter() - t0:.1f} s "
+          f"-> {cache}")
     return 0
 
 

@@ -215,6 +215,27 @@ def test_eval_cli_writes_every_output_deterministically(rt, tmp_path, capsys):
         assert img.ndim == 3 and img.std() > 0.05, png
 
 
+def test_eval_plan_only_fills_the_cache_that_evaluations_read(rt, tmp_path, capsys):
+    from cmrl_ti.cli.main import main
+
+    plans = tmp_path / "plans"
+    argv = ["eval", "--envs", "ultra-small", "--repetitions", "1", "--flights", "2", "--plan-cache", str(plans)]
+    assert main([*argv, "--plan-only", "--no-progress"]) == 0
+    first = capsys.readouterr().out
+    entries = list(plans.glob("quick-*.npz"))
+    assert len(entries) == 1 and "built" in first and entries[0].stem.split("-", 1)[1] in first
+    assert "8 flights in 4 layouts" in first  # ultra-small's four radii x one repetition x two flights
+    stamp = entries[0].stat().st_mtime_ns
+    assert main([*argv, "--plan-only", "--no-progress"]) == 0
+    assert "found in the cache" in capsys.readouterr().out
+    assert entries[0].stat().st_mtime_ns == stamp  # not rebuilt
+    out = tmp_path / "run"
+    assert main([*argv, "--policy", "baseline/reactive", "--set", "episode.max_episode_s=5", "--no-progress",
+                 "--out", str(out)]) == 0
+    assert json.loads((out / "timing.json").read_text())["plan_cached"] == 1.0  # the evaluation used the entry
+    assert list(plans.glob("*")) == entries
+
+
 def test_eval_cli_flies_a_user_scene(rt, tmp_path, capsys):
     from cmrl_ti.cli.main import main
 
