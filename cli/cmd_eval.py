@@ -93,13 +93,31 @@ def policies_for(args: argparse.Namespace, cfg: Config, device: torch.device) ->
     return [(spec, load_policy(spec, cfg, device, check_sampling=False)) for spec in args.policy]
 
 
+def check_counts(args: argparse.Namespace) -> None:
+    """Refuse a count option below 1 before any work."""
+    for name, value in (("--flights", args.flights), ("--repetitions", args.repetitions),
+                        ("--batch-envs", args.batch_envs)):
+        if value is not None and value < 1:
+            raise CommandError(f"{name} must be >= 1, got {value}")
+
+
+def protocol_plan(spec, cfg: Config, cache: Path | None, bar):
+    """The protocol's flight plan from ``cache``, or built (and stored there) with a progress task on ``bar``."""
+    from cmrl_ti.evaluate.plan_cache import cached_plan
+    from cmrl_ti.evaluate.protocol import build_plan
+
+    task = bar.add_task("layouts and shortest paths", total=None)
+    return cached_plan(spec, cfg, cache, lambda: build_plan(
+        spec, cfg, progress=lambda done, total: bar.update(task, completed=done, total=total)))
+
+
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from cmrl_ti import runtime
     from cmrl_ti.agent.manifest import camera_signature, check_camera, read_manifest
     from cmrl_ti.evaluate.metrics import summarize
-    from cmrl_ti.evaluate.protocol import build_plan, make_protocol, parse_presets
+    from cmrl_ti.evaluate.protocol import make_protocol, parse_presets
     from cmrl_ti.sim.plans import plan_for_scene
     from cmrl_ti.sim.scene import Scene
 
@@ -107,10 +125,7 @@ def run(args: argparse.Namespace) -> int:
         return run_plan_only(args)
     if not args.policy or not args.out:
         raise CommandError("cmrl eval needs --policy and --out (or the subcommand: cmrl eval repr ...)")
-    for name, value in (("--flights", args.flights), ("--repetitions", args.repetitions),
-                        ("--batch-envs", args.batch_envs)):
-        if value is not None and value < 1:
-            raise CommandError(f"{name} must be >= 1, got {value}")
+    check_counts(args)
     cfg = with_sampling(build_config(args), args.sampling)
     for spec in args.policy:  # fail before any work (layouts can take minutes) on a bad policy folder
         if "/" in spec and not spec.startswith("baseline/"):
@@ -119,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     protocol = scene is None and args.protocol != "single-obstacle"  # a named protocol's layouts, cached
     spec = make_protocol(args.protocol, parse_presets(args.envs), args.seed, repetitions=args.repetitions,
                          flights=args.flights) if protocol else None
-    from cmrl_ti.evaluate.plan_cache import cached_plan, default_cache_dir
+    from cmrl_ti.evaluate.plan_cache import default_cache_dir
 
     cache = output_dir(args.plan_cache or default_cache_dir(), "--plan-cache") \
         if protocol and args.plan_cache != "off" else None
@@ -133,9 +148,7 @@ def run(args: argparse.Namespace) -> int:
         if scene is not None:
             plan = plan_for_scene(scene, cfg, flights=args.flights or 1, seed=args.seed)
         else:
-            task = bar.add_task("layouts and shortest paths", total=None)
-            plan = cached_plan(spec, cfg, cache, lambda: build_plan(
-                spec, cfg, progress=lambda done, total: bar.update(task, completed=done, total=total)))
+            plan = protocol_plan(spec, cfg, cache, bar)
         tasks = {p: bar.add_task(f"flying {p}", total=plan.size) for p in args.policy}
         from cmrl_ti.evaluate.runner import evaluate
 
@@ -161,17 +174,15 @@ def run_plan_only(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from cmrl_ti import runtime
-    from cmrl_ti.evaluate.plan_cache import cached_plan, default_cache_dir, plan_key
-    from cmrl_ti.evaluate.protocol import build_plan, make_protocol, parse_presets
+    from cmrl_ti.evaluate.plan_cache import default_cache_dir, plan_key
+    from cmrl_ti.evaluate.protocol import make_protocol, parse_presets
 
     if args.scene or args.protocol == "single-obstacle":
         raise CommandError("--plan-only builds a named protocol's plan (quick, full, training, validation); "
                            "a --scene or the single-obstacle protocol has nothing to cache")
     if args.plan_cache == "off":
         raise CommandError("--plan-only writes into the plan cache: give --plan-cache DIR, not 'off'")
-    for name, value in (("--flights", args.flights), ("--repetitions", args.repetitions)):
-        if value is not None and value < 1:
-            raise CommandError(f"{name} must be >= 1, got {value}")
+    check_counts(args)
     cfg = build_config(args)
     spec = make_protocol(args.protocol, parse_presets(args.envs), args.seed, repetitions=args.repetitions,
                          flights=args.flights)
@@ -179,9 +190,7 @@ def run_plan_only(args: argparse.Namespace) -> int:
     runtime.init(args.device, cpu_threads=args.threads)
     t0 = time.perf_counter()
     with progress_bar(not args.no_progress, console=Console(stderr=True), info=False) as bar:
-        task = bar.add_task("layouts and shortest paths", total=None)
-        plan = cached_plan(spec, cfg, cache, lambda: build_plan(
-            spec, cfg, progress=lambda done, total: bar.update(task, completed=done, total=total)))
+        plan = protocol_plan(spec, cfg, cache, bar)
     state = "found in the cache" if plan.timing_s.get("plan_cached") else "built"
     print(f"plan {plan_key(spec, cfg)} ({args.protocol}, {', '.join(spec.presets)}, seed {args.seed}): "
           f"{plan.size} flights in {len(plan.scenes)} layouts, {state} in {time.perf_counter() - t0:.1f} s "
